@@ -1,0 +1,185 @@
+"""Replay buffer that stores each transition once and samples contiguous segments."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+
+class SequenceSamples(NamedTuple):
+    """
+    A batch of segments (operators.md section 1). ``B`` segments of at most ``K`` transitions.
+
+    Entries where ``mask == 0`` hold stale data and must never change a result.
+    """
+
+    observations: th.Tensor  # [B, K, *obs_shape]  s_i
+    actions: th.Tensor  # [B, K, action_dim]  a_i (scaled to [-1, 1] for Box actions)
+    next_observations: th.Tensor  # [B, K, *obs_shape]  s_{i+1}
+    rewards: th.Tensor  # [B, K]  r_i
+    terminations: th.Tensor  # [B, K]  1 where s_{i+1} is terminal (not a time-limit truncation)
+    mask: th.Tensor  # [B, K]  1 where transition i belongs to the segment (a prefix)
+    log_probs: th.Tensor  # [B, K]  log beta(a_i | s_i) recorded at collection (NaN if unknown)
+
+
+class SequenceReplayBuffer(ReplayBuffer):
+    """
+    Replay buffer for multi-step targets: SB3's :class:`~stable_baselines3.common.buffers.ReplayBuffer`
+    storage (each transition stored once) plus one float32 column of behaviour
+    log-probabilities, sampled as segments of ``segment_length`` consecutive
+    transitions of one environment stream.
+
+    A segment starts at a uniformly drawn stored transition and stops before it would
+    cross an episode end (termination or time-limit truncation), the write head, or
+    data not yet written; segments never mix environments. Indices are built as
+    ``[batch, K]`` windows, so sampling has no Python loop over the batch or the segment.
+
+    :param buffer_size: Max number of transitions (over all envs, as in SB3)
+    :param observation_space: Observation space
+    :param action_space: Action space
+    :param device: PyTorch device
+    :param n_envs: Number of parallel environments
+    :param optimize_memory_usage: Read next observations from the following slot, as SB3's
+        ``ReplayBuffer`` does (incompatible with ``handle_timeout_termination``, and terminal
+        observations are then overwritten by the next reset, as in SB3)
+    :param handle_timeout_termination: Treat time-limit truncations as non-terminal
+        (they still end segments)
+    :param segment_length: ``K``, the maximum number of transitions per segment
+    """
+
+    log_probs: np.ndarray
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        segment_length: int = 5,
+    ):
+        if isinstance(observation_space, spaces.Dict):
+            raise ValueError("SequenceReplayBuffer does not support Dict observation spaces")
+        if not isinstance(segment_length, (int, np.integer)) or segment_length < 1:
+            raise ValueError(f"segment_length must be an integer >= 1, got {segment_length!r}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        if segment_length >= self.buffer_size:
+            raise ValueError(
+                f"segment_length ({segment_length}) must be smaller than the per-env buffer size ({self.buffer_size})"
+            )
+        self.segment_length = int(segment_length)
+        self.log_probs = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
+        self._staged_log_prob: np.ndarray | None = None
+
+    def stage_log_prob(self, log_prob: np.ndarray | None) -> None:
+        """
+        Set the behaviour log-probability used by the next :meth:`add` that gets none.
+
+        The algorithms call this right before SB3's ``_store_transition`` so that the
+        backbone's own storing logic (terminal observations, VecNormalize) is reused as is.
+        """
+        self._staged_log_prob = None if log_prob is None else np.asarray(log_prob, dtype=np.float32)
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        log_prob: np.ndarray | None = None,
+    ) -> None:
+        """
+        Store one transition per env.
+
+        :param log_prob: ``[n_envs]`` ``log beta(action | obs)`` of the stored action; when omitted, the
+            staged value (see :meth:`stage_log_prob`) or NaN (unknown; operators that read the
+            behaviour policy then cannot be used)
+        """
+        if log_prob is None:
+            log_prob, self._staged_log_prob = self._staged_log_prob, None
+        if log_prob is None:
+            self.log_probs[self.pos] = np.nan
+        else:
+            log_prob = np.asarray(log_prob, dtype=np.float32).reshape(-1)
+            if log_prob.shape != (self.n_envs,):
+                raise ValueError(f"log_prob must have shape ({self.n_envs},), got {log_prob.shape}")
+            self.log_probs[self.pos] = log_prob
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def _start_indices(self, batch_size: int) -> np.ndarray:
+        """Uniform start positions over the written transitions, as SB3 draws them."""
+        if self.full:
+            if self.optimize_memory_usage:
+                # Slot ``pos`` holds the next observation of ``pos - 1``, not its own observation
+                return (np.random.randint(1, self.buffer_size, size=batch_size) + self.pos) % self.buffer_size
+            return np.random.randint(0, self.buffer_size, size=batch_size)
+        if self.pos == 0:
+            raise ValueError("cannot sample from an empty SequenceReplayBuffer")
+        return np.random.randint(0, self.pos, size=batch_size)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> SequenceSamples:  # type: ignore[override]
+        """
+        Sample ``batch_size`` segments.
+
+        :param batch_size: Number of segments
+        :param env: VecNormalize to normalise observations and rewards at sample time
+        """
+        return self._get_samples(self._start_indices(batch_size), env=env)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> SequenceSamples:  # type: ignore[override]
+        horizon = self.segment_length
+        env_indices = np.random.randint(0, self.n_envs, size=batch_inds.shape)  # [B]
+        return self._segments(batch_inds, env_indices, horizon, env)
+
+    def _segments(
+        self, batch_inds: np.ndarray, env_indices: np.ndarray, horizon: int, env: VecNormalize | None = None
+    ) -> SequenceSamples:
+        offsets = np.arange(horizon)  # [K]
+        indices = (batch_inds[:, None] + offsets[None, :]) % self.buffer_size  # [B, K]
+        envs = env_indices[:, None]  # [B, 1], broadcast against indices
+
+        # Transitions available from each start before the write head (the head itself excluded)
+        if self.full:
+            available = (self.pos - batch_inds - 1) % self.buffer_size + 1  # [B], buffer_size when start == pos
+        else:
+            available = self.pos - batch_inds  # [B]
+        before_head = offsets[None, :] < available[:, None]  # [B, K]
+
+        # Transition j belongs to the segment if no episode ended at transitions 0 .. j-1
+        dones = self.dones[indices, envs] > 0  # [B, K], termination or truncation
+        ended_before = np.zeros_like(dones)
+        ended_before[:, 1:] = np.cumsum(dones[:, :-1], axis=1) > 0
+        mask = before_head & ~ended_before  # [B, K], a prefix with mask[:, 0] = True
+
+        if self.optimize_memory_usage:
+            next_obs = self.observations[(indices + 1) % self.buffer_size, envs]
+        else:
+            next_obs = self.next_observations[indices, envs]
+        terminations = self.dones[indices, envs] * (1.0 - self.timeouts[indices, envs])  # [B, K]
+
+        return SequenceSamples(
+            observations=self.to_torch(self._normalize_obs(self.observations[indices, envs], env), copy=False),  # type: ignore[arg-type]
+            actions=self.to_torch(self.actions[indices, envs], copy=False),
+            next_observations=self.to_torch(self._normalize_obs(next_obs, env), copy=False),  # type: ignore[arg-type]
+            rewards=self.to_torch(self._normalize_reward(self.rewards[indices, envs], env), copy=False),
+            terminations=self.to_torch(terminations.astype(np.float32), copy=False),
+            mask=self.to_torch(mask.astype(np.float32), copy=False),
+            log_probs=self.to_torch(self.log_probs[indices, envs], copy=False),
+        )

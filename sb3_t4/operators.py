@@ -1,0 +1,557 @@
+"""
+Multi-step trace operators: one-step, uncorrected n-step, Peng's Q(lambda), Retrace and T4.
+
+Every operator maps a batch of segments (tensors of shape ``[B, K]``, as laid
+out in the operators contract, ``operators.md``) to one target per segment. The
+recursion, written backwards from the last valid transition ``L - 1``, is
+
+    G_i = r_i + gamma * (1 - term_i) * X_i,   target = G_0
+
+with ``X_i = V_i`` at the last valid step and otherwise
+
+    nstep:           X_i = G_{i+1}
+    pql:             X_i = (1 - lambda) V_i + lambda G_{i+1}
+    retrace / t4:    X_i = V_i + c_{i+1} (G_{i+1} - Q_{i+1})
+
+The functions below are pure tensor functions; the classes bind them to a
+discount factor, a lambda and (for T4) a disagreement proxy, declare which
+inputs they read, and register themselves by name so that the algorithms and
+RL Zoo can build them from a string.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import ClassVar, NamedTuple, TypeVar
+
+import torch as th
+
+__all__ = [
+    "DISAGREEMENTS",
+    "OPERATORS",
+    "T4",
+    "NStep",
+    "OneStep",
+    "PengQLambda",
+    "Retrace",
+    "TraceOperator",
+    "TraceResult",
+    "Traces",
+    "disagreement_probability",
+    "discount_horizon",
+    "effective_lengths",
+    "later_valid",
+    "make_operator",
+    "nstep_return",
+    "one_step_return",
+    "peng_return",
+    "register_operator",
+    "retrace_traces",
+    "t4_traces",
+    "trace_return",
+    "valid_lengths",
+]
+
+#: Every input name an operator may read.
+INPUTS = frozenset({"rewards", "terminations", "mask", "next_values", "q_taken", "log_pi", "log_mu"})
+#: Disagreement proxies accepted by T4 (operators.md section 4).
+DISAGREEMENTS = ("paper", "coupling")
+
+
+# --------------------------------------------------------------------------------------
+# Pure functions
+# --------------------------------------------------------------------------------------
+
+
+def valid_lengths(mask: th.Tensor) -> th.Tensor:
+    """
+    Number of leading ones of ``mask`` (the valid length ``L`` of each segment).
+
+    :param mask: ``[B, K]``, 1 where the transition belongs to the segment
+    :return: ``[B]`` int64
+    """
+    return th.cumprod((mask > 0).long(), dim=1).sum(dim=1)
+
+
+def _backward(
+    rewards: th.Tensor,
+    terminations: th.Tensor,
+    lengths: th.Tensor,
+    gamma: float,
+    last_value: Callable[[int], th.Tensor],
+    continue_value: Callable[[int, th.Tensor], th.Tensor],
+) -> th.Tensor:
+    """
+    Shared backward recursion ``G_i = r_i + gamma * (1 - term_i) * X_i``.
+
+    ``X_i`` is ``last_value(i)`` where ``i + 1 >= L`` and ``continue_value(i, G_{i+1})``
+    otherwise. Entries past the valid length may hold anything: they are only ever
+    discarded by ``torch.where``.
+    """
+    horizon = rewards.shape[1]
+    g = th.zeros_like(rewards[:, 0])
+    for i in reversed(range(horizon)):
+        x = last_value(i)
+        if i + 1 < horizon:
+            x = th.where(lengths > i + 1, continue_value(i, g), x)
+        g = rewards[:, i] + gamma * th.where(terminations[:, i] > 0, th.zeros_like(x), x)
+    return g
+
+
+def one_step_return(rewards: th.Tensor, terminations: th.Tensor, next_values: th.Tensor, gamma: float) -> th.Tensor:
+    """
+    One-step TD target ``r_0 + gamma * (1 - term_0) * V_0``.
+
+    :param rewards: ``[B, K]`` (only column 0 is read)
+    :param terminations: ``[B, K]`` (only column 0 is read)
+    :param next_values: ``[B, K]`` (only column 0 is read)
+    :return: ``[B]``
+    """
+    v = next_values[:, 0]
+    return rewards[:, 0] + gamma * th.where(terminations[:, 0] > 0, th.zeros_like(v), v)
+
+
+def nstep_return(
+    rewards: th.Tensor, terminations: th.Tensor, mask: th.Tensor, next_values: th.Tensor, gamma: float
+) -> th.Tensor:
+    """
+    Uncorrected n-step return ``sum_{i<L} gamma^i r_i + gamma^L (1 - term_{L-1}) V_{L-1}``.
+
+    ``next_values`` is read only at the last valid step ``L - 1``.
+
+    :return: ``[B]``
+    """
+    lengths = valid_lengths(mask)
+    return _backward(rewards, terminations, lengths, gamma, lambda i: next_values[:, i], lambda i, g: g)
+
+
+def peng_return(
+    rewards: th.Tensor,
+    terminations: th.Tensor,
+    mask: th.Tensor,
+    next_values: th.Tensor,
+    gamma: float,
+    lambda_: float,
+) -> th.Tensor:
+    """
+    Peng's Q(lambda): ``X_i = (1 - lambda) V_i + lambda G_{i+1}``, bootstrapped with ``V_{L-1}``.
+
+    :return: ``[B]``
+    """
+    lengths = valid_lengths(mask)
+    if lambda_ == 0.0:
+        # X_i = V_i: G_{i+1} is never read (0 * NaN would otherwise leak into the target)
+        return _backward(rewards, terminations, lengths, gamma, lambda i: next_values[:, i], lambda i, g: next_values[:, i])
+    return _backward(
+        rewards,
+        terminations,
+        lengths,
+        gamma,
+        lambda i: next_values[:, i],
+        lambda i, g: (1.0 - lambda_) * next_values[:, i] + lambda_ * g,
+    )
+
+
+def trace_return(
+    rewards: th.Tensor,
+    terminations: th.Tensor,
+    mask: th.Tensor,
+    next_values: th.Tensor,
+    q_taken: th.Tensor,
+    traces: th.Tensor,
+    gamma: float,
+) -> th.Tensor:
+    """
+    General Retrace return: ``X_i = V_i + c_{i+1} (G_{i+1} - Q_{i+1})``.
+
+    Where ``c_{i+1} == 0`` the correction is not evaluated at all, so ``G_{i+1}``
+    and ``Q_{i+1}`` behind a zero trace are never read.
+
+    :param q_taken: ``[B, K]`` ``Qbar(s_j, a_j)`` (column 0 unused)
+    :param traces: ``[B, K]`` ``c_j`` (column 0 unused)
+    :return: ``[B]``
+    """
+    lengths = valid_lengths(mask)
+
+    def corrected(i: int, g: th.Tensor) -> th.Tensor:
+        c = traces[:, i + 1]
+        v = next_values[:, i]
+        return th.where(c > 0, v + c * (g - q_taken[:, i + 1]), v)
+
+    return _backward(rewards, terminations, lengths, gamma, lambda i: next_values[:, i], corrected)
+
+
+def _log_ratio(log_pi: th.Tensor, log_mu: th.Tensor) -> th.Tensor:
+    # Equal values (the same infinity included) give a ratio of exactly 1.
+    return th.where(log_pi == log_mu, th.zeros_like(log_pi), log_pi - log_mu)
+
+
+def _later_valid(mask: th.Tensor) -> th.Tensor:
+    """``[B, K]`` bool: valid entries with index ``j >= 1`` (where traces live)."""
+    lengths = valid_lengths(mask)
+    index = th.arange(mask.shape[1], device=mask.device)
+    return (index >= 1) & (index < lengths[:, None])
+
+
+def retrace_traces(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tensor, lambda_: float) -> th.Tensor:
+    """
+    Retrace traces ``c_j = lambda * min(1, pi(a_j|s_j) / mu(a_j|s_j))``, computed in log space.
+
+    :return: ``[B, K]``, 0 at column 0 and past the valid length
+    """
+    ratio = th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
+    return th.where(_later_valid(mask), lambda_ * ratio, th.zeros_like(ratio))
+
+
+def disagreement_probability(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tensor, kind: str = "paper") -> th.Tensor:
+    """
+    Per-step disagreement probability ``p_j`` of T4.
+
+    - ``"paper"`` (Eq. 16): ``clip(1 - min(mu(a_j|s_j), pi(a_j|s_j)), 0, 1)``.
+    - ``"coupling"``: ``1 - min(1, pi/mu)``; its expectation under ``mu`` is ``TV(mu, pi)``.
+
+    :return: ``[B, K]`` in ``[0, 1]``, 0 at column 0 and past the valid length
+    """
+    if kind == "paper":
+        p = 1.0 - th.exp(th.clamp(th.minimum(log_mu, log_pi), max=0.0))
+    elif kind == "coupling":
+        p = 1.0 - th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
+    else:
+        raise ValueError(f"Unknown disagreement {kind!r}: expected one of {DISAGREEMENTS}")
+    return th.where(_later_valid(mask), p, th.zeros_like(p))
+
+
+def discount_horizon(gamma: float) -> float:
+    """``H = ceil(1 / (1 - gamma))`` (1e-9 below to absorb rounding), infinite for ``gamma == 1``."""
+    if gamma >= 1.0:
+        return math.inf
+    return float(math.ceil(1.0 / (1.0 - gamma) - 1e-9))
+
+
+def t4_traces(
+    p: th.Tensor, mask: th.Tensor, uniform: th.Tensor, lambda_: float, horizon: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    T4's stochastic truncation.
+
+    ``A_j = 1[u_j < p_j]`` (the chains still disagree: the trace continues), ``T`` the
+    first ``j >= 1`` with ``A_j = 0`` (``L`` if none), ``K_hat = max(1, min(H, T, L))``
+    and ``c_j = lambda`` for ``1 <= j < K_hat``, 0 from ``K_hat`` on.
+
+    :param p: ``[B, K]`` disagreement probabilities
+    :param uniform: ``[B, K]`` draws from ``U(0, 1)``
+    :return: traces ``[B, K]`` and ``K_hat`` ``[B]`` (int64)
+    """
+    disagree = _later_valid(mask) & (uniform < p)
+    # T = 1 + number of leading disagreements A_1, A_2, ...; A_j = 0 past L, so T <= L.
+    meeting = 1 + th.cumprod(disagree[:, 1:].long(), dim=1).sum(dim=1)
+    k_hat = meeting if math.isinf(horizon) else th.clamp(meeting, max=int(horizon))
+    k_hat = th.clamp(k_hat, min=1)
+    index = th.arange(mask.shape[1], device=mask.device)
+    active = (index >= 1) & (index < k_hat[:, None])
+    traces = th.where(active, th.full_like(p, lambda_), th.zeros_like(p))
+    return traces, k_hat
+
+
+def effective_lengths(traces: th.Tensor) -> th.Tensor:
+    """
+    ``1 + the number of leading non-zero traces c_1, c_2, ...`` (operators.md section 5).
+
+    :param traces: ``[B, K]``, already 0 past the valid length
+    :return: ``[B]`` int64
+    """
+    return 1 + th.cumprod((traces[:, 1:] != 0).long(), dim=1).sum(dim=1)
+
+
+# --------------------------------------------------------------------------------------
+# Operators and registry
+# --------------------------------------------------------------------------------------
+
+
+class Traces(NamedTuple):
+    """Trace coefficients ``c`` ``[B, K]`` and, for T4, the disagreement probabilities ``p`` ``[B, K]``."""
+
+    coefs: th.Tensor
+    disagreement: th.Tensor | None = None
+
+
+class TraceResult(NamedTuple):
+    """What :meth:`TraceOperator.compute` returns; every tensor is detached from any graph."""
+
+    targets: th.Tensor  # [B]
+    lengths: th.Tensor  # [B] int64, effective length (operators.md section 5)
+    traces: th.Tensor  # [B, K], c_j (0 at column 0 and past the valid length)
+    disagreement: th.Tensor | None  # [B, K] T4's p_j, None for the other operators
+
+
+class TraceOperator(ABC):
+    """
+    Base class of the multi-step operators.
+
+    A subclass sets ``reads`` (the inputs it uses, a subset of :data:`INPUTS`),
+    ``bootstrap_all`` (False when ``next_values`` is read only at the last step of
+    the effective length) and implements :meth:`traces` and :meth:`returns`.
+    Operators of the Retrace family only need :meth:`traces`; the default
+    :meth:`returns` is :func:`trace_return`.
+
+    :param gamma: Discount factor, in [0, 1]
+    :param lambda_: Trace decay, in [0, 1]
+    """
+
+    name: ClassVar[str] = ""
+    reads: ClassVar[frozenset[str]] = INPUTS
+    bootstrap_all: ClassVar[bool] = True
+
+    def __init__(self, gamma: float, lambda_: float = 1.0) -> None:
+        gamma, lambda_ = float(gamma), float(lambda_)
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if not 0.0 <= lambda_ <= 1.0:
+            raise ValueError(f"lambda_ must be in [0, 1], got {lambda_}")
+        self.gamma = gamma
+        self.lambda_ = lambda_
+
+    @property
+    def reads_behaviour(self) -> bool:
+        """Whether the operator reads ``log_mu`` (the behaviour policy's log-probabilities)."""
+        return "log_mu" in self.reads
+
+    @property
+    def reads_target_policy(self) -> bool:
+        """Whether the operator reads ``log_pi`` (the target policy's log-probabilities)."""
+        return "log_pi" in self.reads
+
+    @abstractmethod
+    def traces(
+        self,
+        mask: th.Tensor,
+        log_pi: th.Tensor | None = None,
+        log_mu: th.Tensor | None = None,
+        uniform: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> Traces:
+        """Trace coefficients ``c_j`` ``[B, K]`` (0 at column 0 and past the valid length)."""
+
+    def returns(
+        self,
+        rewards: th.Tensor,
+        terminations: th.Tensor,
+        mask: th.Tensor,
+        next_values: th.Tensor,
+        q_taken: th.Tensor | None,
+        traces: th.Tensor,
+    ) -> th.Tensor:
+        """Targets ``[B]`` given the traces from :meth:`traces`."""
+        assert q_taken is not None, f"{type(self).__name__} needs q_taken"
+        return trace_return(rewards, terminations, mask, next_values, q_taken, traces, self.gamma)
+
+    @th.no_grad()
+    def compute(
+        self,
+        rewards: th.Tensor,
+        terminations: th.Tensor,
+        mask: th.Tensor,
+        next_values: th.Tensor,
+        q_taken: th.Tensor | None = None,
+        log_pi: th.Tensor | None = None,
+        log_mu: th.Tensor | None = None,
+        uniform: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> TraceResult:
+        """
+        Targets, effective lengths, traces and (T4) disagreement probabilities.
+
+        All inputs are ``[B, K]``; see operators.md section 2 for their meaning.
+        Inputs the operator does not read may be ``None`` or hold anything.
+        """
+        tr = self.traces(mask, log_pi=log_pi, log_mu=log_mu, uniform=uniform, generator=generator)
+        targets = self.returns(rewards, terminations, mask, next_values, q_taken, tr.coefs)
+        return TraceResult(targets, effective_lengths(tr.coefs), tr.coefs, tr.disagreement)
+
+    def targets(
+        self,
+        rewards: th.Tensor,
+        terminations: th.Tensor,
+        mask: th.Tensor,
+        next_values: th.Tensor,
+        q_taken: th.Tensor | None = None,
+        log_pi: th.Tensor | None = None,
+        log_mu: th.Tensor | None = None,
+        uniform: th.Tensor | None = None,
+        generator: th.Generator | None = None,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """``(targets [B], lengths [B])``; the arguments are those of :meth:`compute`."""
+        result = self.compute(rewards, terminations, mask, next_values, q_taken, log_pi, log_mu, uniform, generator)
+        return result.targets, result.lengths
+
+    def _require(self, **tensors: th.Tensor | None) -> None:
+        missing = [name for name, value in tensors.items() if value is None]
+        if missing:
+            raise ValueError(f"operator {self.name!r} reads {', '.join(missing)}, which was not given")
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(gamma={self.gamma}, lambda_={self.lambda_})"
+
+
+OPERATORS: dict[str, type[TraceOperator]] = {}
+_OperatorT = TypeVar("_OperatorT", bound=type[TraceOperator])
+
+
+def register_operator(name: str, *, overwrite: bool = False) -> Callable[[_OperatorT], _OperatorT]:
+    """
+    Class decorator: make a :class:`TraceOperator` subclass available by ``name``
+    to :func:`make_operator`, the algorithms' ``operator=`` argument and RL Zoo.
+
+    .. code-block:: python
+
+        @register_operator("tree_backup")
+        class TreeBackup(TraceOperator):
+            reads = frozenset({"rewards", "terminations", "mask", "next_values", "q_taken", "log_pi"})
+
+            def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None):
+                coefs = self.lambda_ * th.exp(th.clamp(log_pi, max=0.0))
+                return Traces(th.where(later_valid(mask), coefs, 0.0))
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"operator name must be a non-empty string, got {name!r}")
+
+    def decorator(cls: _OperatorT) -> _OperatorT:
+        if not (isinstance(cls, type) and issubclass(cls, TraceOperator)):
+            raise TypeError(f"@register_operator({name!r}) expects a TraceOperator subclass, got {cls!r}")
+        unknown = set(cls.reads) - INPUTS
+        if unknown:
+            raise ValueError(f"{cls.__name__}.reads has unknown inputs {sorted(unknown)}; allowed: {sorted(INPUTS)}")
+        if name in OPERATORS and OPERATORS[name] is not cls and not overwrite:
+            raise ValueError(f"an operator named {name!r} is already registered ({OPERATORS[name].__name__})")
+        OPERATORS[name] = cls
+        cls.name = name
+        return cls
+
+    return decorator
+
+
+def make_operator(
+    operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, **kwargs: object
+) -> TraceOperator:
+    """
+    Build an operator from its registered name (an instance is returned as is,
+    after checking that its ``gamma`` matches).
+
+    Keyword arguments that the operator's constructor does not take (such as
+    ``disagreement`` for operators other than T4) are ignored only when they are
+    ``None``; otherwise they are an error.
+
+    :param operator: a name from :data:`OPERATORS` or a :class:`TraceOperator`
+    :param gamma: discount factor (owned by the algorithm)
+    :param lambda_: trace decay
+    """
+    if isinstance(operator, TraceOperator):
+        if not math.isclose(operator.gamma, float(gamma), rel_tol=0.0, abs_tol=1e-12):
+            raise ValueError(f"the operator's gamma ({operator.gamma}) differs from the algorithm's gamma ({gamma})")
+        return operator
+    if not isinstance(operator, str) or operator not in OPERATORS:
+        raise ValueError(f"Unknown operator {operator!r}: expected one of {sorted(OPERATORS)} or a TraceOperator instance")
+    cls = OPERATORS[operator]
+    accepted = inspect.signature(cls.__init__).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values())
+    options = {}
+    for key, value in kwargs.items():
+        if key in accepted or takes_any:
+            options[key] = value
+        elif value is not None:
+            raise ValueError(f"operator {operator!r} does not take {key!r}")
+    return cls(gamma=gamma, lambda_=lambda_, **options)
+
+
+def later_valid(mask: th.Tensor) -> th.Tensor:
+    """Public alias of the ``[B, K]`` mask of valid entries with ``j >= 1`` (for user-defined traces)."""
+    return _later_valid(mask)
+
+
+@register_operator("one_step")
+class OneStep(TraceOperator):
+    """One-step TD target (SAC's / TD3's own); ``lambda_`` is ignored."""
+
+    reads = frozenset({"rewards", "terminations", "next_values"})
+    bootstrap_all = False
+
+    def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
+        return Traces(th.zeros(mask.shape, dtype=th.float32, device=mask.device))
+
+    def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
+        return one_step_return(rewards, terminations, next_values, self.gamma)
+
+
+@register_operator("nstep")
+class NStep(TraceOperator):
+    """Uncorrected n-step return over the whole valid segment (trace 1); ``lambda_`` is ignored."""
+
+    reads = frozenset({"rewards", "terminations", "mask", "next_values"})
+    bootstrap_all = False
+
+    def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
+        later = _later_valid(mask)
+        return Traces(later.to(th.float32))
+
+    def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
+        return nstep_return(rewards, terminations, mask, next_values, self.gamma)
+
+
+@register_operator("pql")
+class PengQLambda(TraceOperator):
+    """Peng's Q(lambda) (Kozuno et al., 2021): trace ``lambda`` at every step, no correction."""
+
+    reads = frozenset({"rewards", "terminations", "mask", "next_values"})
+
+    def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
+        later = _later_valid(mask)
+        return Traces(later.to(th.float32) * self.lambda_)
+
+    def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
+        return peng_return(rewards, terminations, mask, next_values, self.gamma, self.lambda_)
+
+
+@register_operator("retrace")
+class Retrace(TraceOperator):
+    """Retrace (Munos et al., 2016): ``c_j = lambda * min(1, pi/mu)``."""
+
+    def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
+        self._require(log_pi=log_pi, log_mu=log_mu)
+        return Traces(retrace_traces(log_pi, log_mu, mask, self.lambda_))  # type: ignore[arg-type]
+
+
+@register_operator("t4")
+class T4(TraceOperator):
+    """
+    T4, Time To Truncate Trajectory: Retrace whose traces are ``lambda * A_j`` with
+    ``A_j ~ Bernoulli(p_j)``, truncated at the first agreement or at the discount
+    horizon ``ceil(1 / (1 - gamma))`` (operators.md section 4).
+
+    :param gamma: Discount factor
+    :param lambda_: Trace decay (the paper uses 0.7 on MuJoCo, 1 on Atari)
+    :param disagreement: ``"paper"`` (Eq. 16, the default) or ``"coupling"``
+        (``1 - min(1, pi/mu)``, an unbiased estimate of the action-level TV distance)
+    """
+
+    def __init__(self, gamma: float, lambda_: float = 1.0, disagreement: str = "paper") -> None:
+        super().__init__(gamma, lambda_)
+        if disagreement not in DISAGREEMENTS:
+            raise ValueError(f"Unknown disagreement {disagreement!r}: expected one of {DISAGREEMENTS}")
+        self.disagreement = disagreement
+        self.horizon = discount_horizon(self.gamma)
+
+    def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
+        self._require(log_pi=log_pi, log_mu=log_mu)
+        p = disagreement_probability(log_pi, log_mu, mask, self.disagreement)  # type: ignore[arg-type]
+        if uniform is None:
+            uniform = th.rand(p.shape, generator=generator, device=p.device, dtype=p.dtype)
+        elif uniform.shape != p.shape:
+            raise ValueError(f"uniform has shape {tuple(uniform.shape)}, expected {tuple(p.shape)}")
+        coefs, _ = t4_traces(p, mask, uniform, self.lambda_, self.horizon)
+        return Traces(coefs, p)
+
+    def __repr__(self) -> str:
+        return f"T4(gamma={self.gamma}, lambda_={self.lambda_}, disagreement={self.disagreement!r})"
