@@ -195,11 +195,12 @@ class SACMultiStep(MultiStepMixin, SAC):
         v_rows, q_rows = self._target_rows(data, traces.coefs)
 
         if params is None:
-            mean_v, log_std_v, _ = self.actor.get_action_dist_params(data.next_observations[v_rows])
+            # (with gSDE, dist_kwargs carries the latent features of these rows)
+            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(data.next_observations[v_rows])
         else:
             keep = v_rows[mask]
-            mean_v, log_std_v = params[0][keep], params[1][keep]
-        next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v)
+            mean_v, log_std_v, dist_kwargs = params[0][keep], params[1][keep], {}
+        next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
 
         obs_rows, action_rows = [data.next_observations[v_rows]], [next_actions]
         if q_rows is not None:

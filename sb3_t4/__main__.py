@@ -1,0 +1,61 @@
+"""
+Train ``SACMultiStep`` (T4 by default) on a small environment and print its evaluation return.
+
+    python -m sb3_t4 --env Pendulum-v1 --steps 10000
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_t4.operators import DISAGREEMENTS, OPERATORS
+from sb3_t4.sac_multistep import SACMultiStep
+
+
+def main(argv: list[str] | None = None) -> float:
+    parser = argparse.ArgumentParser(prog="python -m sb3_t4", description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--env", default="Pendulum-v1", help="Gymnasium id (continuous actions)")
+    parser.add_argument("--operator", default="t4", choices=sorted(OPERATORS))
+    parser.add_argument("--steps", type=int, default=10_000, help="environment steps")
+    parser.add_argument("--cap-length", type=int, default=5)
+    parser.add_argument("--lambda", dest="lambda_", type=float, default=0.7)
+    parser.add_argument("--disagreement", default="paper", choices=DISAGREEMENTS)
+    parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--save", default=None, help="where to save the trained model (.zip)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    args = parser.parse_args(argv)
+
+    model = SACMultiStep(
+        "MlpPolicy",
+        args.env,
+        operator=args.operator,
+        cap_length=args.cap_length,
+        lambda_=args.lambda_,
+        disagreement=args.disagreement,
+        learning_rate=args.learning_rate,
+        seed=args.seed,
+        verbose=0,
+    )
+    model.learn(args.steps, progress_bar=not args.no_progress)
+    if args.save:
+        model.save(args.save)
+
+    import gymnasium as gym
+
+    eval_env = Monitor(gym.make(args.env))
+    eval_env.reset(seed=args.seed + 10_000)
+    mean_return, std_return = evaluate_policy(model, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+    print(
+        f"SACMultiStep(operator={args.operator!r}) on {args.env} after {args.steps} steps: "
+        f"evaluation return {mean_return:.1f} +/- {std_return:.1f} over {args.eval_episodes} episodes"
+    )
+    return float(mean_return)
+
+
+if __name__ == "__main__":
+    main()
