@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 
+import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
@@ -28,7 +29,15 @@ def main(argv: list[str] | None = None) -> float:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--save", default=None, help="where to save the trained model (.zip)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--num-threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (small MLPs run fastest on one; <= 0 keeps torch's default)",
+    )
     args = parser.parse_args(argv)
+    if args.num_threads > 0:
+        th.set_num_threads(args.num_threads)
 
     model = SACMultiStep(
         "MlpPolicy",

@@ -197,7 +197,9 @@ class MultiStepMixin:
         if not isinstance(buffer, SequenceReplayBuffer):
             raise ValueError(f"expected a SequenceReplayBuffer, loaded {type(buffer).__name__}")
         if buffer.segment_length != self.cap_length:
-            raise ValueError(f"the loaded buffer's segment_length ({buffer.segment_length}) differs from cap_length ({self.cap_length})")
+            raise ValueError(
+                f"the loaded buffer's segment_length ({buffer.segment_length}) differs from cap_length ({self.cap_length})"
+            )
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_last_log_prob"]  # type: ignore[misc]

@@ -433,9 +433,7 @@ def register_operator(name: str, *, overwrite: bool = False) -> Callable[[_Opera
     return decorator
 
 
-def make_operator(
-    operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, **kwargs: object
-) -> TraceOperator:
+def make_operator(operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, **kwargs: object) -> TraceOperator:
     """
     Build an operator from its registered name (an instance is returned as is,
     after checking that its ``gamma`` matches).
@@ -466,6 +464,10 @@ def make_operator(
     return cls(gamma=gamma, lambda_=lambda_, **options)
 
 
+def _float_dtype(mask: th.Tensor) -> th.dtype:
+    return mask.dtype if mask.is_floating_point() else th.float32
+
+
 def later_valid(mask: th.Tensor) -> th.Tensor:
     """Public alias of the ``[B, K]`` mask of valid entries with ``j >= 1`` (for user-defined traces)."""
     return _later_valid(mask)
@@ -479,7 +481,7 @@ class OneStep(TraceOperator):
     bootstrap_all = False
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
-        return Traces(th.zeros(mask.shape, dtype=th.float32, device=mask.device))
+        return Traces(th.zeros(mask.shape, dtype=_float_dtype(mask), device=mask.device))
 
     def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
         return one_step_return(rewards, terminations, next_values, self.gamma)
@@ -493,8 +495,7 @@ class NStep(TraceOperator):
     bootstrap_all = False
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
-        later = _later_valid(mask)
-        return Traces(later.to(th.float32))
+        return Traces(_later_valid(mask).to(_float_dtype(mask)))
 
     def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
         return nstep_return(rewards, terminations, mask, next_values, self.gamma)
@@ -507,8 +508,7 @@ class PengQLambda(TraceOperator):
     reads = frozenset({"rewards", "terminations", "mask", "next_values"})
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
-        later = _later_valid(mask)
-        return Traces(later.to(th.float32) * self.lambda_)
+        return Traces(_later_valid(mask).to(_float_dtype(mask)) * self.lambda_)
 
     def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
         return peng_return(rewards, terminations, mask, next_values, self.gamma, self.lambda_)

@@ -309,4 +309,3 @@ class SACMultiStep(MultiStepMixin, SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
