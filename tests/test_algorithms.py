@@ -144,7 +144,14 @@ def test_training_step_equals_sb3(ours_algo, theirs_algo, operator, n_steps):
     extra = {"policy_delay": 1} if ours_algo is TD3MultiStep else {}
     ours = _filled(ours_algo, operator=operator, cap_length=max(n_steps, 1), **extra)
     theirs = theirs_algo(
-        "MlpPolicy", "Pendulum-v1", buffer_size=1_000, batch_size=32, policy_kwargs=dict(TINY), seed=0, n_steps=n_steps, **extra
+        "MlpPolicy",
+        "Pendulum-v1",
+        buffer_size=1_000,
+        batch_size=32,
+        policy_kwargs=dict(TINY),
+        seed=0,
+        n_steps=n_steps,
+        **extra,
     )
     _same_start(ours, theirs)
     for model in (ours, theirs):
