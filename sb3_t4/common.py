@@ -117,18 +117,31 @@ class MultiStepMixin:
         # Read the noise's distribution before it is drawn (Ornstein-Uhlenbeck steps when called)
         noise = None if action_noise is None else noise_gaussian(action_noise, n_envs, action_dim)
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)  # type: ignore[misc]
-        actions = th.as_tensor(np.asarray(buffer_action, dtype=np.float64).reshape(n_envs, action_dim))
-        if warmup:
-            if action_noise is None:
-                log_prob = uniform_log_prob(n_envs, action_dim)
-            elif noise is None:
-                log_prob = np.full(n_envs, np.nan, dtype=np.float32)
-            else:
-                log_prob = uniform_plus_noise_log_prob(actions, th.as_tensor(noise[0]), th.as_tensor(noise[1])).numpy()
-        else:
-            log_prob = self._policy_log_prob(actions, action_noise, noise)
-        self._last_log_prob = np.asarray(log_prob, dtype=np.float32)
+        log_prob = self._behaviour_log_prob(buffer_action, warmup, action_noise, noise)
+        self._last_log_prob = np.asarray(log_prob, dtype=np.float32).reshape(n_envs)
         return action, buffer_action
+
+    def _behaviour_log_prob(
+        self,
+        buffer_action: np.ndarray,
+        warmup: bool,
+        action_noise: ActionNoise | None,
+        noise: tuple[np.ndarray, np.ndarray] | None,
+    ) -> np.ndarray:
+        """
+        ``log beta(a | s)`` ``[n_envs]`` of the buffer actions, for Box actions: SB3's uniform
+        warm-up draw (plus the action noise, if any), then :meth:`_policy_log_prob`.
+        """
+        n_envs = buffer_action.shape[0]
+        action_dim = int(np.prod(self.action_space.shape))  # type: ignore[attr-defined]
+        actions = th.as_tensor(np.asarray(buffer_action, dtype=np.float64).reshape(n_envs, action_dim))
+        if not warmup:
+            return self._policy_log_prob(actions, action_noise, noise)
+        if action_noise is None:
+            return uniform_log_prob(n_envs, action_dim)
+        if noise is None:
+            return np.full(n_envs, np.nan, dtype=np.float32)
+        return uniform_plus_noise_log_prob(actions, th.as_tensor(noise[0]), th.as_tensor(noise[1])).numpy()
 
     def _policy_log_prob(
         self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
