@@ -493,3 +493,16 @@ def test_td3_refuses_what_has_no_density():
     with pytest.raises(ValueError, match="NormalActionNoise"):
         tiny(TD3MultiStep, operator="t4", action_noise=NormalActionNoise(np.zeros(1), np.zeros(1)))
     tiny(TD3MultiStep, operator="nstep", target_policy_noise=0.0, action_noise=UnknownNoise()).learn(80)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_optimize_memory_usage(algo):
+    model = tiny(
+        algo,
+        operator="t4",
+        optimize_memory_usage=True,
+        replay_buffer_kwargs=dict(handle_timeout_termination=False),
+    )
+    assert not hasattr(model.replay_buffer, "next_observations")
+    model.learn(150)
+    assert 1.0 <= model.logger.name_to_value["train/trace_length"] <= 5.0
