@@ -1,0 +1,530 @@
+"""
+Speed benchmark: SACMultiStep / TD3MultiStep against SB3's SAC / TD3 on one CPU thread.
+
+What is measured, for every configuration (backbone x operator x batch size):
+
+- **env steps/s** with one gradient step per env step (``train_freq=1``, ``gradient_steps=1``):
+  wall time of ``model.learn(steps, reset_num_timesteps=False)`` chunks, after the replay
+  buffer was filled once with ``learning_starts`` uniformly random warm-up steps (untimed);
+- **train ms/step**: wall time of ``model.train(train_steps, batch_size)`` called directly
+  (gradient steps only: no env, no action selection, no storing);
+- the mean ``train/trace_length`` (and ``train/trace_coef``, ``train/disagreement``) that the
+  multi-step algorithms log, averaged over every update of the timed chunks.
+
+The configurations of one backbone and one batch size are interleaved in rounds: each round
+runs SB3's backbone first, the variants in a freshly shuffled order, and the backbone again
+last, so that machine noise hits them alike. Each ratio is computed inside one round (time per
+step of the variant / the mean of the two bracketing backbone runs, all at the same batch size,
+seconds apart); the median (and quartiles) over rounds is reported.
+
+Usage (the command that produced ``speed.md``)::
+
+    python benchmarks/speed.py --env Hopper-v5 --steps 60 --train-steps 30 --repeats 20 \
+        --batch-sizes 100 256 --algos sac td3 --profile --out benchmarks/speed.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import functools
+import io
+import platform
+import random
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import stable_baselines3
+import torch as th
+from stable_baselines3 import SAC, TD3
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.noise import NormalActionNoise
+
+import sb3_t4
+from sb3_t4 import SACMultiStep, TD3MultiStep
+
+OPERATOR_NAMES = ("one_step", "nstep", "pql", "retrace", "t4")
+#: Goals of the issue: maximum ratio (time per step / SB3 backbone's) by operator and batch size.
+GOALS: dict[str, dict[int, float]] = {
+    "nstep": {100: 1.1, 256: 1.1},
+    "pql": {100: 1.6, 256: 1.9},
+    "retrace": {100: 1.6, 256: 1.9},
+    "t4": {100: 1.6, 256: 1.9},
+    "t4_coupling": {100: 1.6, 256: 1.9},
+}
+TRACE_KEYS = ("train/trace_length", "train/trace_coef", "train/disagreement")
+
+
+class CaptureLogger(Logger):
+    """An SB3 logger without outputs that keeps every value of the trace statistics it is given."""
+
+    def __init__(self) -> None:
+        super().__init__(folder=None, output_formats=[])
+        self.captured: dict[str, list[float]] = {key: [] for key in TRACE_KEYS}
+        self.capturing = False
+
+    def record(self, key: str, value: Any, exclude: str | tuple[str, ...] | None = None) -> None:
+        if self.capturing and key in self.captured:
+            self.captured[key].append(float(value))
+        super().record(key, value, exclude)
+
+
+@dataclass
+class Config:
+    algo: str  # "sac" or "td3"
+    name: str  # row label, e.g. "SB3 SAC", "SACMultiStep t4"
+    key: str  # "base", "sb3_nstep5", or the operator name ("t4_coupling" for the coupling proxy)
+    batch_size: int
+    model: BaseAlgorithm | None = None
+    logger: CaptureLogger | None = None
+    learn_s_per_step: list[float] = field(default_factory=list)
+    train_s_per_step: list[float] = field(default_factory=list)
+    # the SB3 backbone's time per step in the same round: mean of the two runs that bracket it
+    learn_ref: list[float] = field(default_factory=list)
+    train_ref: list[float] = field(default_factory=list)
+
+
+def make_model(algo: str, key: str, env_id: str, batch_size: int, args: argparse.Namespace) -> BaseAlgorithm:
+    env = gym.make(env_id)
+    common: dict[str, Any] = dict(
+        learning_starts=args.learning_starts,
+        batch_size=batch_size,
+        buffer_size=args.buffer_size,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs=dict(net_arch=[256, 256]),
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
+    )
+    if algo == "td3":
+        n_actions = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
+        common["action_noise"] = NormalActionNoise(np.zeros(n_actions), args.td3_noise * np.ones(n_actions))
+    backbone, multistep = (SAC, SACMultiStep) if algo == "sac" else (TD3, TD3MultiStep)
+    if key == "base":
+        return backbone("MlpPolicy", env, **common)
+    if key == "sb3_nstep5":
+        return backbone("MlpPolicy", env, n_steps=args.cap_length, **common)
+    operator, disagreement = ("t4", "coupling") if key == "t4_coupling" else (key, "paper")
+    return multistep(
+        "MlpPolicy",
+        env,
+        operator=operator,
+        cap_length=args.cap_length,
+        lambda_=args.lambda_,
+        disagreement=disagreement,
+        **common,
+    )
+
+
+def build_configs(args: argparse.Namespace) -> list[Config]:
+    configs = []
+    for algo in args.algos:
+        label = "SAC" if algo == "sac" else "TD3"
+        keys = [
+            ("base", f"SB3 {label}"),
+            ("sb3_nstep5", f"SB3 {label} n_steps={args.cap_length}"),
+            *[(op, f"{label}MultiStep {op}") for op in OPERATOR_NAMES],
+            ("t4_coupling", f"{label}MultiStep t4 (coupling)"),
+        ]
+        for batch_size in args.batch_sizes:
+            for key, name in keys:
+                configs.append(Config(algo, name, key, batch_size))
+    return configs
+
+
+def timed_round(config: Config, args: argparse.Namespace) -> None:
+    model, logger = config.model, config.logger
+    assert model is not None and logger is not None
+    logger.capturing = True
+    start = time.perf_counter()
+    model.learn(args.steps, reset_num_timesteps=False)
+    config.learn_s_per_step.append((time.perf_counter() - start) / args.steps)
+    start = time.perf_counter()
+    model.train(gradient_steps=args.train_steps, batch_size=config.batch_size)
+    config.train_s_per_step.append((time.perf_counter() - start) / args.train_steps)
+    logger.capturing = False
+
+
+def paired_ratio(values: list[float], reference: list[float]) -> tuple[float, float, float]:
+    """Median and quartiles over rounds of variant / reference, both measured in the same round."""
+    if not reference:  # the backbone itself
+        return 1.0, 1.0, 1.0
+    ratios = np.asarray(values) / np.asarray(reference)
+    q25, median, q75 = np.percentile(ratios, [25, 50, 75])
+    return float(median), float(q25), float(q75)
+
+
+# ------------------------------------------------------------------------------ profiling
+
+
+class Timers:
+    """
+    Wall-clock accumulators around methods (one perf_counter pair per call). A call made
+    inside another wrapped call is recorded under ``"outer > inner"``, and every wrapped
+    call's own time excluding its wrapped children under ``"outer (self)"``.
+    """
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = {}
+        self.children: dict[str, float] = {}
+        self._stack: list[str] = []
+        self._restore: list[tuple[Any, str, Any]] = []
+
+    def add(self, label: str, seconds: float) -> None:
+        self.total[label] = self.total.get(label, 0.0) + seconds
+
+    def wrap(self, obj: Any, attr: str, label: str) -> None:
+        if obj is None or not hasattr(obj, attr):
+            return
+        original = getattr(obj, attr)
+        had_own = hasattr(obj, "__dict__") and attr in vars(obj)
+
+        @functools.wraps(original)
+        def timed(*a: Any, **k: Any) -> Any:
+            path = f"{self._stack[-1]} > {label}" if self._stack else label
+            self._stack.append(path)
+            start = time.perf_counter()
+            try:
+                return original(*a, **k)
+            finally:
+                seconds = time.perf_counter() - start
+                self._stack.pop()
+                self.add(path, seconds)
+                if self._stack:
+                    self.children[self._stack[-1]] = self.children.get(self._stack[-1], 0.0) + seconds
+
+        setattr(obj, attr, timed)
+        self._restore.append((obj, attr, original if had_own else None))
+
+    def unwrap(self) -> None:
+        for obj, attr, original in reversed(self._restore):
+            if original is None:
+                delattr(obj, attr)
+            else:
+                setattr(obj, attr, original)
+        self._restore.clear()
+
+    def per_step(self, steps: int) -> dict[str, float]:
+        """ms per gradient step for each path, plus ``(self)`` rows for paths with wrapped children."""
+        out = {k: v / steps * 1000 for k, v in self.total.items()}
+        for parent, child_seconds in self.children.items():
+            out[f"{parent} (self)"] = (self.total[parent] - child_seconds) / steps * 1000
+        return out
+
+
+@contextlib.contextmanager
+def timed_backward(timers: Timers) -> Iterator[None]:
+    """Time every ``Tensor.backward`` call (the backward passes of all losses)."""
+    original = th.Tensor.backward
+
+    def backward(self: th.Tensor, *a: Any, **k: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return original(self, *a, **k)
+        finally:
+            timers.add("backward (all losses)", time.perf_counter() - start)
+
+    th.Tensor.backward = backward  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        th.Tensor.backward = original  # type: ignore[method-assign]
+
+
+def instrument(model: BaseAlgorithm, timers: Timers) -> None:
+    policy: Any = model.policy
+    timers.wrap(model.replay_buffer, "sample", "buffer.sample")
+    timers.wrap(policy.actor, "action_log_prob", "actor.action_log_prob")  # SAC: a ~ pi and log pi
+    timers.wrap(policy.actor, "get_action_dist_params", "actor.get_action_dist_params")  # SAC: actor MLP pass
+    timers.wrap(policy.actor, "forward", "actor.forward")  # TD3: actor MLP pass (actor loss)
+    timers.wrap(getattr(policy, "actor_target", None), "forward", "actor_target.forward")  # TD3
+    timers.wrap(policy.critic, "forward", "critic.forward")
+    timers.wrap(policy.critic, "q1_forward", "critic.q1_forward")
+    timers.wrap(policy.critic_target, "forward", "critic_target.forward")
+    for optimizer in (policy.actor.optimizer, policy.critic.optimizer, getattr(model, "ent_coef_optimizer", None)):
+        timers.wrap(optimizer, "step", "optimizer.step")
+        timers.wrap(optimizer, "zero_grad", "optimizer.zero_grad")
+    timers.wrap(model, "_multistep_target", "_multistep_target")
+    timers.wrap(model, "_target_rows", "_target_rows")
+    timers.wrap(model, "_accumulate_trace_stats", "_accumulate_trace_stats")
+    operator = getattr(model, "trace_operator", None)
+    timers.wrap(operator, "traces", "operator.traces")
+    timers.wrap(operator, "returns", "operator.returns")
+
+
+def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
+    """Where the time of one gradient step goes: method timers and the top torch ops."""
+    lines = ["## Profile: where the time of one gradient step goes", ""]
+    lines.append(
+        f"After the timed runs, `model.train({args.profile_steps}, batch_size)` is called on each model with its "
+        "methods wrapped by wall-clock timers (ms per gradient step). `a > b` is time in `b` called from `a`; "
+        "`a (self)` is `a`'s time outside the wrapped calls it makes: for `_multistep_target` that is the tensor "
+        "book-keeping around the network passes (boolean indexing, scatters into [B, K], the log-probabilities of "
+        "the stored actions, sampling a~ and its log-probability). *train (other)* is the rest of `train()` "
+        "(losses, polyak updates, `.item()`). The models are measured one after the other, so compare rows "
+        "within a column more than across columns."
+    )
+    lines.append("")
+    targets = [c for c in configs if c.key in ("base", "nstep", "pql", "retrace", "t4", "t4_coupling")]
+    for algo in args.algos:
+        for batch_size in args.batch_sizes:
+            group = [c for c in targets if c.batch_size == batch_size and c.algo == algo]
+            if not group:
+                continue
+            results = []
+            for config in group:
+                model = config.model
+                assert model is not None
+                model.train(gradient_steps=10, batch_size=batch_size)  # warm
+                timers = Timers()
+                instrument(model, timers)
+                with timed_backward(timers):
+                    start = time.perf_counter()
+                    model.train(gradient_steps=args.profile_steps, batch_size=batch_size)
+                    wall = time.perf_counter() - start
+                timers.unwrap()
+                per = timers.per_step(args.profile_steps)
+                per["train (wall)"] = wall / args.profile_steps * 1000
+                top_level = sum(
+                    v for k, v in per.items() if " > " not in k and not k.endswith("(self)") and k != "train (wall)"
+                )
+                per["train (other)"] = per["train (wall)"] - top_level
+                results.append((config.name, per))
+            keys: list[str] = []
+            for _, per in results:
+                keys += [k for k in per if k not in keys]
+            order = ["train (wall)", *sorted(k for k in keys if k != "train (wall)")]
+            lines.append(f"### {algo.upper()}, batch {batch_size} (ms per gradient step)")
+            lines.append("")
+            lines.append("| section | " + " | ".join(name for name, _ in results) + " |")
+            lines.append("|---|" + "---:|" * len(results))
+            for k in order:
+                lines.append(f"| {k} | " + " | ".join(f"{per[k]:.3f}" if k in per else "" for _, per in results) + " |")
+            lines.append("")
+
+    # torch op-level view of SACMultiStep t4 and SB3 SAC at the smallest batch
+    from torch.profiler import ProfilerActivity, profile
+
+    for config in configs:
+        if config.algo != args.algos[0] or config.batch_size != min(args.batch_sizes) or config.key not in ("base", "t4"):
+            continue
+        model = config.model
+        assert model is not None
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            model.train(gradient_steps=args.profile_steps, batch_size=config.batch_size)
+        events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:15]
+        total = sum(e.self_cpu_time_total for e in prof.key_averages())
+        lines.append(
+            f"### torch.profiler, {config.name}, batch {config.batch_size}: top ops by self CPU time "
+            f"(profiler overhead inflates small ops; total {total / args.profile_steps / 1000:.2f} ms/step under the profiler)"
+        )
+        lines.append("")
+        lines.append("| op | self ms/step | share | calls/step |")
+        lines.append("|---|---:|---:|---:|")
+        for e in events:
+            lines.append(
+                f"| `{e.key}` | {e.self_cpu_time_total / args.profile_steps / 1000:.3f} | "
+                f"{100 * e.self_cpu_time_total / total:.1f}% | {e.count / args.profile_steps:.1f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or "unknown"
+    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+    name = fields.get("Model name", "unknown").strip()
+    cpus = fields.get("CPU(s)", "?").strip()
+    return f"{name}, {cpus} CPU(s) (lscpu)"
+
+
+def write_report(configs: list[Config], args: argparse.Namespace, command: str, elapsed: float, profile_md: str) -> None:
+    rows = []
+    for config in configs:
+        logger = config.logger
+        assert logger is not None
+        trace = {k: (float(np.mean(v)) if v else None) for k, v in logger.captured.items()}
+        learn_ratio, learn_q25, learn_q75 = paired_ratio(config.learn_s_per_step, config.learn_ref)
+        train_ratio, train_q25, train_q75 = paired_ratio(config.train_s_per_step, config.train_ref)
+        goal = GOALS.get(config.key, {}).get(config.batch_size)
+        rows.append(
+            dict(
+                algo=config.algo,
+                batch_size=config.batch_size,
+                config=config.name,
+                key=config.key,
+                env_steps_per_s=1.0 / float(np.median(config.learn_s_per_step)),
+                ratio_env_step_time=learn_ratio,
+                ratio_env_step_time_q25=learn_q25,
+                ratio_env_step_time_q75=learn_q75,
+                train_ms_per_grad_step=1000 * float(np.median(config.train_s_per_step)),
+                ratio_grad_step_time=train_ratio,
+                ratio_grad_step_time_q25=train_q25,
+                ratio_grad_step_time_q75=train_q75,
+                non_train_ms_per_env_step=1000
+                * (float(np.median(config.learn_s_per_step)) - float(np.median(config.train_s_per_step))),
+                goal=goal,
+                goal_met_env_steps=None if goal is None else learn_ratio <= goal,
+                goal_met_grad_steps=None if goal is None else train_ratio <= goal,
+                trace_length=trace["train/trace_length"],
+                trace_coef=trace["train/trace_coef"],
+                disagreement=trace["train/disagreement"],
+                timed_chunks=len(config.learn_s_per_step),
+            )
+        )
+
+    csv_path = args.out.rsplit(".", 1)[0] + ".csv"
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    def fmt(x: float | None, spec: str = ".2f") -> str:
+        return "" if x is None else format(x, spec)
+
+    def yes_no(x: bool | None) -> str:
+        return "" if x is None else ("yes" if x else "**no**")
+
+    md = [
+        "# Speed: multi-step SAC / TD3 against SB3's SAC / TD3",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"- versions: python {platform.python_version()}, torch {th.__version__}, stable-baselines3 "
+        f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
+        f"- CPU: {cpu_model()}; `torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
+        "device cpu; the machine was shared with other jobs during the run, so absolute speeds are noisy: "
+        "read the ratios, each computed within one repeat",
+        f"- env {args.env}; one gradient step per env step (`train_freq=1`, `gradient_steps=1`); "
+        "`net_arch=[256, 256]` for actor and critics of every row (SB3's default MLP for SAC; SB3's TD3 default is "
+        "[400, 300], replaced by [256, 256] so that both backbones match the paper's networks); "
+        f"K = `cap_length` = {args.cap_length}, `lambda_` = {args.lambda_}; TD3 (all TD3 rows) with "
+        f"`NormalActionNoise(0, {args.td3_noise})`; SB3 defaults otherwise (SAC lr 3e-4, automatic entropy; TD3 lr 1e-3, "
+        f"policy_delay 2; gamma 0.99, tau 0.005), `buffer_size={args.buffer_size}`, seed {args.seed}",
+        f"- protocol: each model first collects `learning_starts={args.learning_starts}` uniformly random steps "
+        f"(untimed), then per repeat `learn({args.steps}, reset_num_timesteps=False)` is timed (env steps/s, includes "
+        f"acting, env stepping, storing, and for the multi-step classes computing log beta of every action) and then "
+        f"`train({args.train_steps}, batch_size)` called directly (gradient steps only); {args.repeats} rounds per "
+        "backbone and batch size; a round runs SB3's backbone first, the other configurations in a freshly shuffled "
+        "order, and the backbone again last; each ratio is the row's time per step over the mean of the two bracketing "
+        "backbone runs of the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
+        "(quartiles of the within-round ratios in brackets)",
+        "- ratio = time per step of the row / time per step of SB3 SAC (or TD3) at the same batch size "
+        "(a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s)",
+        "- goals (issue): nstep <= 1.1 at both sizes; pql, retrace, t4 <= 1.6 at batch 100 and <= 1.9 at batch 256 "
+        '(t4 coupling held to t4\'s goal); "goal met" is given for the env-steps ratio and for the gradient-step ratio',
+        "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
+        "(coef: `train/trace_coef`, p: `train/disagreement`, T4 only)",
+        f"- total wall time of the run: {elapsed / 60:.1f} min",
+        "",
+    ]
+    for algo in args.algos:
+        for batch_size in args.batch_sizes:
+            group = [r for r in rows if r["algo"] == algo and r["batch_size"] == batch_size]
+            md.append(f"## {algo.upper()}, batch size {batch_size}")
+            md.append("")
+            md.append(
+                "| configuration | env steps/s | ratio (env step time) | train ms/grad step | ratio (grad step time) | "
+                "non-train ms/env step | goal | goal met (env steps) | goal met (grad steps) | trace length | trace coef | p |"
+            )
+            md.append("|---|---:|---:|---:|---:|---:|---:|:---:|:---:|---:|---:|---:|")
+            for r in group:
+                md.append(
+                    f"| {r['config']} | {r['env_steps_per_s']:.1f} | {r['ratio_env_step_time']:.2f} "
+                    f"({r['ratio_env_step_time_q25']:.2f}-{r['ratio_env_step_time_q75']:.2f}) | "
+                    f"{r['train_ms_per_grad_step']:.2f} | {r['ratio_grad_step_time']:.2f} "
+                    f"({r['ratio_grad_step_time_q25']:.2f}-{r['ratio_grad_step_time_q75']:.2f}) | "
+                    f"{r['non_train_ms_per_env_step']:.2f} | {fmt(r['goal'], '.1f')} | {yes_no(r['goal_met_env_steps'])} | "
+                    f"{yes_no(r['goal_met_grad_steps'])} | {fmt(r['trace_length'])} | {fmt(r['trace_coef'])} | "
+                    f"{fmt(r['disagreement'])} |"
+                )
+            md.append("")
+    md.append(f"CSV beside this file: `{csv_path.rsplit('/', 1)[-1]}`.")
+    md.append("")
+    if profile_md:
+        md.append(profile_md)
+        md.append("")
+    with open(args.out, "w") as f:
+        f.write("\n".join(md))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--steps", type=int, default=60, help="env steps per timed learn() chunk")
+    parser.add_argument("--train-steps", type=int, default=30, help="gradient steps per timed direct train() call")
+    parser.add_argument("--repeats", type=int, default=20, help="rounds per backbone and batch size")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[100, 256])
+    parser.add_argument("--algos", nargs="+", choices=["sac", "td3"], default=["sac", "td3"])
+    parser.add_argument("--learning-starts", type=int, default=2000)
+    parser.add_argument("--buffer-size", type=int, default=100_000)
+    parser.add_argument("--cap-length", type=int, default=5)
+    parser.add_argument("--lambda", dest="lambda_", type=float, default=0.7)
+    parser.add_argument("--td3-noise", type=float, default=0.1)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", action="store_true", help="append a profile of one gradient step")
+    parser.add_argument("--profile-steps", type=int, default=100)
+    parser.add_argument("--out", default="benchmarks/speed.md")
+    args = parser.parse_args(argv)
+    command = "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
+
+    th.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore")
+    started = time.perf_counter()
+    configs = build_configs(args)
+    for config in configs:
+        config.model = make_model(config.algo, config.key, args.env, config.batch_size, args)
+        config.logger = CaptureLogger()
+        config.model.set_logger(config.logger)
+        config.model.learn(args.learning_starts)  # warm-up: uniform random actions, no gradient step
+        # one untimed chunk so that lazy initialisations do not land in the first timed repeat
+        config.model.learn(max(50, args.steps), reset_num_timesteps=False)
+    print(f"set-up done in {time.perf_counter() - started:.0f} s", flush=True)
+
+    rng = random.Random(args.seed)
+    groups = [(algo, bs) for bs in args.batch_sizes for algo in args.algos]
+    for round_ in range(args.repeats):
+        for algo, batch_size in groups:
+            group = [c for c in configs if c.algo == algo and c.batch_size == batch_size]
+            base = next(c for c in group if c.key == "base")
+            others = [c for c in group if c is not base]
+            rng.shuffle(others)
+            # the backbone brackets the round: run first and last, the others in a fresh random order
+            for config in [base, *others, base]:
+                timed_round(config, args)
+            learn_ref, train_ref = float(np.mean(base.learn_s_per_step[-2:])), float(np.mean(base.train_s_per_step[-2:]))
+            for config in others:
+                config.learn_ref.append(learn_ref)
+                config.train_ref.append(train_ref)
+            ordered = sorted(others, key=lambda c: c.key)
+            summary = ", ".join(f"{c.key} {c.learn_s_per_step[-1] / learn_ref:.2f}" for c in ordered)
+            print(f"round {round_} {algo} B={batch_size} ({time.perf_counter() - started:.0f} s): {summary}", flush=True)
+    profile_md = ""
+    if args.profile:
+        buffer = io.StringIO()
+        with contextlib.redirect_stdout(buffer):
+            profile_md = profile_models(configs, args)
+    elapsed = time.perf_counter() - started
+    write_report(configs, args, command, elapsed, profile_md)
+    print(f"wrote {args.out} in {elapsed / 60:.1f} min", flush=True)
+
+
+if __name__ == "__main__":
+    main()

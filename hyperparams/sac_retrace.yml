@@ -1,0 +1,79 @@
+# RL Zoo hyperparameters of sac_retrace: sb3_t4's SACMultiStep with Retrace (operator fixed).
+#   python -m rl_zoo3.train --algo sac_retrace --env Walker2d-v5
+# Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
+# any key, e.g. -params lambda_:0.9 cap_length:8.
+# operator, cap_length, lambda_ and disagreement are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+
+# === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
+
+Hopper-v5: &mujoco-defaults
+  policy: 'MlpPolicy'
+  n_timesteps: !!float 1e6
+  learning_rate: !!float 1e-3
+  batch_size: 100
+  buffer_size: 1000000       # 1e6
+  gamma: 0.99
+  tau: 0.005                 # the paper's Polyak factor 0.995 is SB3's 1 - tau
+  learning_starts: 10000
+  train_freq: 1
+  gradient_steps: 1
+  ent_coef: 'auto_0.2'       # Table 3: a fixed 0.2 and automatic tuning; we tune, starting at 0.2
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  operator: 'retrace'
+  cap_length: 5
+  lambda_: 0.7
+
+HalfCheetah-v5:
+  <<: *mujoco-defaults
+
+Walker2d-v5:
+  <<: *mujoco-defaults
+
+Ant-v5:
+  <<: *mujoco-defaults
+
+Humanoid-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 2e6   # as the zoo's Humanoid
+
+# Not in the paper: its MuJoCo settings with a shorter run and warm-up
+InvertedPendulum-v5:
+  <<: *mujoco-defaults
+  n_timesteps: !!float 1e5
+  learning_starts: 1000
+
+# === Not in the paper: the zoo's own sac.yml entries plus the trace parameters, so that a run
+# differs from --algo sac by the critic target only ===
+
+Pendulum-v1:
+  n_timesteps: 20000
+  policy: 'MlpPolicy'
+  learning_rate: !!float 1e-3
+  operator: 'retrace'
+  cap_length: 5
+  lambda_: 0.7
+
+LunarLanderContinuous-v3:
+  n_timesteps: !!float 5e5
+  policy: 'MlpPolicy'
+  batch_size: 256
+  learning_rate: lin_7.3e-4
+  buffer_size: 1000000
+  ent_coef: 'auto'
+  gamma: 0.99
+  tau: 0.01
+  train_freq: 1
+  gradient_steps: 1
+  learning_starts: 10000
+  policy_kwargs: "dict(net_arch=[400, 300])"
+  operator: 'retrace'
+  cap_length: 5
+  lambda_: 0.7
+
+# Environments not listed above
+default:
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  operator: 'retrace'
+  cap_length: 5
+  lambda_: 0.7

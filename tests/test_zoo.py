@@ -1,0 +1,376 @@
+"""
+RL Zoo and Optuna: the literal zoo commands in subprocesses (tiny budgets), the import hook, packaged YAML, samplers.
+
+The subprocess tests need the package installed with its hook (``pip install -e ".[tests]"``); every
+one runs in a temporary folder with ``OMP_NUM_THREADS=1`` and overrides ``learning_starts`` (the
+YAML's 10000 would mean no update at these budgets) and, where the sampler does not choose it, the
+network size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import sb3_t4
+import sb3_t4_zoo_hook
+from sb3_t4.zoo import ZOO_ALGOS, SACNStep, TD3Retrace, hyperparams_dir, hyperparams_path, register
+
+pytest.importorskip("rl_zoo3")
+optuna = pytest.importorskip("optuna")
+
+REPO = Path(__file__).resolve().parent.parent
+TIMEOUT = 240
+LEARNING_STARTS = "learning_starts:100"
+TINY_NET = "policy_kwargs:dict(net_arch=[32])"
+MUJOCO = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
+OTHER_ENVS = ("InvertedPendulum-v5", "Pendulum-v1", "LunarLanderContinuous-v3", "default")
+
+
+def environment(**extra: str) -> dict[str, str]:
+    env = {key: value for key, value in os.environ.items() if key != sb3_t4_zoo_hook.ENV_VAR}
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **extra)
+    return env
+
+
+def python(*args: str, cwd: Path, check: bool = True, **extra_env: str) -> subprocess.CompletedProcess:
+    """``python ARGS`` in ``cwd``; on an unexpected exit status, fail with the end of its output."""
+    result = subprocess.run(
+        [sys.executable, *args], cwd=cwd, env=environment(**extra_env), capture_output=True, text=True, timeout=TIMEOUT
+    )
+    if check and result.returncode != 0:
+        pytest.fail(
+            f"python {' '.join(args)} exited with {result.returncode}:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+        )
+    return result
+
+
+def run_dir(log_folder: Path, algo: str, env_id: str, run: int = 1) -> Path:
+    return log_folder / algo / f"{env_id}_{run}"
+
+
+def saved_config(run: Path, env_id: str) -> dict:
+    with open(run / env_id / "config.yml") as file:
+        return dict(yaml.load(file, Loader=yaml.UnsafeLoader))
+
+
+def trace_params(algo: str) -> dict[str, object]:
+    """Non-default trace parameters for ``-params`` (checked on the saved model)."""
+    operator = ZOO_ALGOS[algo].operator
+    params: dict[str, object] = {"cap_length": 3}
+    if operator != "nstep":
+        params["lambda_"] = 0.5
+    if operator == "t4":
+        params["disagreement"] = "coupling"
+    return params
+
+
+def as_cli(params: dict[str, object]) -> list[str]:
+    return [f"{key}:{value!r}" for key, value in params.items()]
+
+
+def check_model(path: Path, algo: str, operator: str, params: dict[str, object]) -> None:
+    model = ZOO_ALGOS[algo].cls.load(path, device="cpu")
+    assert model.trace_operator.name == operator
+    for key, value in params.items():
+        assert getattr(model, key) == value, key
+
+
+# ---------------------------------------------------------------------------------- the import hook
+
+
+def test_plain_python_imports_only_the_tiny_hook(tmp_path):
+    """``python -c "import json"``: no rl_zoo3 (nor sb3_t4, torch, optuna); the hook adds one module and nothing else."""
+    code = "import json, sys; print(json.dumps(sorted(sys.modules)))"
+    modules = set(json.loads(python("-c", code, cwd=tmp_path).stdout))
+    heavy = {name for name in modules if name.split(".")[0] in ("rl_zoo3", "sb3_t4", "torch", "optuna", "stable_baselines3")}
+    assert not heavy
+    assert "sb3_t4_zoo_hook" in modules, "the .pth of the import hook is not installed in this environment"
+    modules_off = set(json.loads(python("-c", code, cwd=tmp_path, SB3_T4_NO_ZOO_HOOK="1").stdout))
+    assert modules == modules_off  # switched on or off, start-up imports the same (tiny) module
+
+
+def test_hook_registers_right_after_rl_zoo3_and_can_be_switched_off(tmp_path):
+    code = (
+        "import json, sys, rl_zoo3\n"
+        "from rl_zoo3.utils import ALGOS\n"
+        "from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER\n"
+        "print(json.dumps({'algos': sorted(ALGOS), 'samplers': sorted(HYPERPARAMS_SAMPLER),\n"
+        "    'converters': sorted(HYPERPARAMS_CONVERTER), 'loader': type(rl_zoo3.__loader__).__name__,\n"
+        "    'finders': [type(f).__name__ for f in sys.meta_path]}))"
+    )
+    on = json.loads(python("-c", code, cwd=tmp_path).stdout)
+    for key in ("algos", "samplers", "converters"):
+        assert set(ZOO_ALGOS) <= set(on[key])
+    assert on["loader"] != "_RegisteringLoader" and "ZooFinder" not in on["finders"]  # the hook cleans up after itself
+    off = json.loads(python("-c", code, cwd=tmp_path, SB3_T4_NO_ZOO_HOOK="1").stdout)
+    assert not set(ZOO_ALGOS) & set(off["algos"] + off["samplers"] + off["converters"])
+    assert "sac" in off["algos"] and "ZooFinder" not in off["finders"]
+
+
+def test_finder_runs_its_callback_once_after_the_package_and_is_idempotent(tmp_path, monkeypatch):
+    package = tmp_path / "fake_zoo_package"
+    package.mkdir()
+    (package / "__init__.py").write_text("VALUE = 42\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(sys, "meta_path", [finder for finder in sys.meta_path if not sb3_t4_zoo_hook._is_hook(finder)])
+    monkeypatch.setattr(sb3_t4_zoo_hook, "TARGET", "fake_zoo_package")
+    calls = []
+    monkeypatch.setattr(sb3_t4_zoo_hook, "_register", lambda: calls.append(sys.modules["fake_zoo_package"].VALUE))
+    monkeypatch.delenv(sb3_t4_zoo_hook.ENV_VAR, raising=False)
+
+    assert sb3_t4_zoo_hook.install() and sb3_t4_zoo_hook.install()
+    assert sum(sb3_t4_zoo_hook._is_hook(finder) for finder in sys.meta_path) == 1
+    importlib.invalidate_caches()
+    module = importlib.import_module("fake_zoo_package")
+    monkeypatch.delitem(sys.modules, "fake_zoo_package")
+    assert calls == [42]  # after the package's code ran, once
+    assert not any(sb3_t4_zoo_hook._is_hook(finder) for finder in sys.meta_path)
+    assert type(module.__loader__).__name__ == "SourceFileLoader" and module.__spec__.loader is module.__loader__
+
+    monkeypatch.setenv(sb3_t4_zoo_hook.ENV_VAR, "1")
+    assert not sb3_t4_zoo_hook.install()
+    assert not any(sb3_t4_zoo_hook._is_hook(finder) for finder in sys.meta_path)
+
+
+def test_register_is_idempotent():
+    from rl_zoo3.exp_manager import ExperimentManager
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
+    from rl_zoo3.utils import ALGOS
+
+    register()
+    register()
+    for algo, zoo_algo in ZOO_ALGOS.items():
+        assert ALGOS[algo] is zoo_algo.cls
+        assert HYPERPARAMS_SAMPLER[algo].__name__ == f"sample_{algo}_params"
+    for method in (ExperimentManager.__init__, ExperimentManager._preprocess_action_noise):
+        assert not hasattr(method.__wrapped__, "_sb3_t4_zoo_patch")  # wrapped once
+
+
+# ---------------------------------------------------------------------------------- packaged YAML
+
+
+@pytest.mark.parametrize("algo", sorted(ZOO_ALGOS))
+def test_packaged_yaml_has_the_papers_values(algo):
+    zoo_algo = ZOO_ALGOS[algo]
+    path = hyperparams_path(algo)
+    text = path.read_text()
+    config = yaml.safe_load(text)
+    assert set(MUJOCO + OTHER_ENVS) <= set(config)
+    paper = dict(
+        learning_rate=1e-3,
+        batch_size=100,
+        buffer_size=1_000_000,
+        gamma=0.99,
+        tau=0.005,
+        learning_starts=10_000,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs="dict(net_arch=[256, 256])",
+        cap_length=5,
+        lambda_=0.7,
+    )
+    if zoo_algo.backbone == "sac":
+        paper["ent_coef"] = "auto_0.2"
+        assert "starting at 0.2" in next(line for line in text.splitlines() if "ent_coef" in line)
+    else:
+        paper.update(policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5, noise_type="normal", noise_std=0.1)
+    for env_id in MUJOCO:
+        for key, value in paper.items():
+            assert config[env_id][key] == value, (env_id, key)
+        assert isinstance(config[env_id]["buffer_size"], int)
+    for env_id in MUJOCO + OTHER_ENVS:
+        assert config[env_id]["operator"] == zoo_algo.operator
+        assert ("disagreement" in config[env_id]) == (zoo_algo.operator == "t4")
+        assert "n_timesteps" in config[env_id] and config[env_id]["policy"] == "MlpPolicy"
+
+
+def test_yaml_lookup_defaults_to_the_package_and_conf_wins(tmp_path):
+    from rl_zoo3.exp_manager import ExperimentManager
+
+    for algo in ZOO_ALGOS:
+        manager = ExperimentManager(argparse.Namespace(), algo, "Pendulum-v1", str(tmp_path))
+        assert manager.config == str(hyperparams_path(algo)) and Path(manager.config).is_file()
+    explicit = str(tmp_path / "mine.yml")
+    assert ExperimentManager(argparse.Namespace(), "sac_t4", "Pendulum-v1", str(tmp_path), config=explicit).config == explicit
+    assert Path(ExperimentManager(argparse.Namespace(), "sac", "Pendulum-v1", str(tmp_path)).config).parent.parent.name == (
+        "rl_zoo3"
+    )
+
+
+def test_one_copy_of_the_yaml():
+    """A wheel holds ``sb3_t4/hyperparams``, a checkout ``hyperparams/``; where both exist they are identical."""
+    packaged = Path(sb3_t4.__file__).resolve().parent / "hyperparams"
+    checkout = Path(sb3_t4.__file__).resolve().parent.parent / "hyperparams"
+    assert hyperparams_dir() == (packaged if packaged.is_dir() else checkout)
+    assert sorted(path.name for path in hyperparams_dir().glob("*.yml")) == sorted(f"{algo}.yml" for algo in ZOO_ALGOS)
+    if packaged.is_dir() and checkout.is_dir():
+        for path in checkout.glob("*.yml"):
+            assert (packaged / path.name).read_text() == path.read_text(), path.name
+
+
+def test_trial_without_noise_means_no_noise():
+    from rl_zoo3.exp_manager import ExperimentManager
+    from stable_baselines3.common.env_util import make_vec_env
+
+    manager = ExperimentManager(argparse.Namespace(), "td3_t4", "Pendulum-v1", "unused")
+    env = make_vec_env("Pendulum-v1")
+    hyperparams = manager._preprocess_action_noise({"noise_type": None, "noise_std": 0.3, "gamma": 0.9}, {}, env)
+    assert hyperparams == {"action_noise": None, "gamma": 0.9}
+    hyperparams = manager._preprocess_action_noise({"noise_type": "normal", "noise_std": 0.3}, {}, env)
+    assert hyperparams["action_noise"]._sigma == pytest.approx(np.array([0.3]))
+
+
+# ---------------------------------------------------------------------------------- Optuna samplers
+
+
+@pytest.mark.parametrize("algo", sorted(ZOO_ALGOS))
+def test_sampler_extends_the_zoos_and_the_converter_replays_it(algo):
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+    zoo_algo = ZOO_ALGOS[algo]
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0), direction="maximize")
+    trial = study.ask()
+    sampled = HYPERPARAMS_SAMPLER[algo](trial, 1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
+    backbone_trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    backbone = HYPERPARAMS_SAMPLER[zoo_algo.backbone](
+        backbone_trial, 1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}}
+    )
+    expected = {"cap_length"} | ({"lambda_"} if zoo_algo.operator != "nstep" else set())
+    expected |= {"disagreement"} if zoo_algo.operator == "t4" else set()
+    assert set(sampled) == set(backbone) | expected
+    assert set(trial.params) == set(backbone_trial.params) | expected
+    assert 2 <= sampled["cap_length"] <= 10 and 0.0 <= sampled.get("lambda_", 0.5) <= 1.0
+
+    converted = HYPERPARAMS_CONVERTER[algo](trial.params)  # what --trial-id applies
+    for key, value in sampled.items():
+        if key != "action_noise":
+            assert converted[key] == value, key
+    model = zoo_algo.cls("MlpPolicy", "Pendulum-v1", buffer_size=1_000, device="cpu", **sampled)
+    assert model.trace_operator.name == zoo_algo.operator and model.cap_length == sampled["cap_length"]
+
+
+def test_fixed_operator_baselines_refuse_another_operator():
+    with pytest.raises(ValueError, match="sac_nstep fixes operator='nstep'"):
+        SACNStep("MlpPolicy", "Pendulum-v1", operator="t4")
+    assert TD3Retrace("MlpPolicy", "Pendulum-v1", buffer_size=1_000).trace_operator.name == "retrace"
+
+
+# ---------------------------------------------------------------------------------- the literal zoo commands
+
+
+@pytest.mark.parametrize("algo", sorted(ZOO_ALGOS))
+def test_zoo_train_then_enjoy(algo, tmp_path):
+    """``python -m rl_zoo3.train --algo ALGO`` leaves a model that ``python -m rl_zoo3.enjoy`` loads."""
+    params = trace_params(algo)
+    command = f"-m rl_zoo3.train --algo {algo} --env Pendulum-v1 -n 200 --seed 0 -f logs --eval-freq -1 -params"
+    python(*command.split(), LEARNING_STARTS, TINY_NET, *as_cli(params), cwd=tmp_path)
+    run = run_dir(tmp_path / "logs", algo, "Pendulum-v1")
+    check_model(run / "Pendulum-v1.zip", algo, ZOO_ALGOS[algo].operator, params)
+    assert saved_config(run, "Pendulum-v1")["operator"] == ZOO_ALGOS[algo].operator
+    enjoyed = python(*f"-m rl_zoo3.enjoy --algo {algo} --env Pendulum-v1 -f logs/ --no-render -n 200".split(), cwd=tmp_path)
+    assert "Episode Reward" in enjoyed.stdout
+
+
+def test_literal_walker2d_train_with_the_usual_flags_then_enjoy(tmp_path):
+    pytest.importorskip("mujoco")
+    pytest.importorskip("tensorboard")
+    command = "-m rl_zoo3.train --algo sac_t4 --env Walker2d-v5 -n 300 --seed 0 -f logs --eval-freq 200 --eval-episodes 2"
+    trained = python(
+        *command.split(), *"-tb tb --vec-env subproc --progress -params".split(), LEARNING_STARTS, TINY_NET, cwd=tmp_path
+    )
+    assert f"Loading hyperparameters from: {hyperparams_path('sac_t4')}" in trained.stdout
+    run = run_dir(tmp_path / "logs", "sac_t4", "Walker2d-v5")
+    for name in ("Walker2d-v5.zip", "best_model.zip", "evaluations.npz"):
+        assert (run / name).is_file(), name
+    assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+    config = saved_config(run, "Walker2d-v5")
+    assert config["batch_size"] == 100 and config["ent_coef"] == "auto_0.2" and config["learning_starts"] == 100
+    check_model(run / "Walker2d-v5.zip", "sac_t4", "t4", {"cap_length": 5, "lambda_": 0.7, "disagreement": "paper"})
+
+    enjoyed = python(*"-m rl_zoo3.enjoy --algo sac_t4 --env Walker2d-v5 -f logs/ --no-render".split(), cwd=tmp_path)
+    assert f"Loading {Path('logs') / 'sac_t4' / 'Walker2d-v5_1' / 'Walker2d-v5.zip'}" in enjoyed.stdout
+
+
+def report(log_folder: Path, algo: str) -> list[dict]:
+    import csv
+
+    (path,) = (log_folder / algo).glob("report_*.csv")
+    assert path.with_suffix(".pkl").is_file()
+    with open(path) as file:
+        return list(csv.DictReader(file))
+
+
+def test_literal_optimize_finishes_and_writes_its_report(tmp_path):
+    command = (
+        "-m rl_zoo3.train --algo sac_t4 --env Pendulum-v1 -optimize --n-trials 2 -n 150 -f logs --seed 0 --eval-episodes 1"
+    )
+    python(*command.split(), "-params", LEARNING_STARTS, cwd=tmp_path)
+    rows = report(tmp_path / "logs", "sac_t4")
+    assert len(rows) == 2 and {row["state"] for row in rows} == {"COMPLETE"}
+    for row in rows:
+        assert 0.0 <= float(row["params_lambda_"]) <= 1.0
+        assert 2 <= int(row["params_cap_length"]) <= 10 and row["params_disagreement"] in ("paper", "coupling")
+        assert row["params_learning_rate"] and row["params_batch_size_pow"]  # the zoo's own SAC sampler
+
+
+def test_two_workers_share_one_study_and_trial_id_replays_a_trial(tmp_path):
+    storage, study_name = f"sqlite:///{tmp_path / 'study.db'}", "td3_t4-pendulum"
+    optuna.create_study(storage=storage, study_name=study_name, direction="maximize")  # once, before the workers
+    shared = f"--storage {storage} --study-name {study_name} -params {LEARNING_STARTS}"
+    command = f"-m rl_zoo3.train --algo td3_t4 --env Pendulum-v1 -optimize --n-trials 2 -n 150 --eval-episodes 1 {shared}"
+    workers = [
+        subprocess.Popen(
+            [sys.executable, *command.split(), "-f", f"logs_{worker}", "--seed", str(worker)],
+            cwd=tmp_path,
+            env=environment(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for worker in (1, 2)
+    ]
+    outputs = [worker.communicate(timeout=TIMEOUT)[0] for worker in workers]
+    assert [worker.returncode for worker in workers] == [0, 0], "\n".join(output[-3000:] for output in outputs)
+    trials = optuna.load_study(storage=storage, study_name=study_name).trials
+    assert sorted(trial.number for trial in trials) == [0, 1, 2, 3]
+    assert all(trial.state.is_finished() for trial in trials)
+    assert {"lambda_", "cap_length", "disagreement", "noise_type"} <= set(trials[1].params)
+
+    command = f"-m rl_zoo3.train --algo td3_t4 --env Pendulum-v1 --trial-id 1 -n 150 -f logs_trial --eval-freq -1 {shared}"
+    python(*command.split(), cwd=tmp_path)
+    run = run_dir(tmp_path / "logs_trial", "td3_t4", "Pendulum-v1")
+    config = saved_config(run, "Pendulum-v1")
+    for key in ("lambda_", "cap_length", "disagreement"):
+        assert config[key] == trials[1].params[key], key
+    check_model(run / "Pendulum-v1.zip", "td3_t4", "t4", {key: trials[1].params[key] for key in ("lambda_", "cap_length")})
+
+
+def test_explicit_route_without_the_hook(tmp_path):
+    off = {sb3_t4_zoo_hook.ENV_VAR: "1"}
+    refused = python("-m", "rl_zoo3.train", "--algo", "sac_t4", "--env", "Pendulum-v1", cwd=tmp_path, check=False, **off)
+    assert refused.returncode == 2 and "invalid choice: 'sac_t4'" in refused.stderr
+    params = {"operator": "retrace", "lambda_": 0.9}
+    command = "--algo sac_t4 --env Pendulum-v1 -n 200 -f logs --eval-freq -1 -params"
+    python(
+        str(REPO / "zoo_scripts" / "train.py"),
+        *command.split(),
+        LEARNING_STARTS,
+        TINY_NET,
+        *as_cli(params),
+        cwd=tmp_path,
+        **off,
+    )
+    check_model(run_dir(tmp_path / "logs", "sac_t4", "Pendulum-v1") / "Pendulum-v1.zip", "sac_t4", "retrace", params)
+    command = "--algo sac_t4 --env Pendulum-v1 -f logs/ --no-render -n 200"
+    enjoyed = python(str(REPO / "zoo_scripts" / "enjoy.py"), *command.split(), cwd=tmp_path, **off)
+    assert "Episode Reward" in enjoyed.stdout
