@@ -178,6 +178,31 @@ class MultiStepMixin:
             q_rows = (index >= 1) & (index < lengths[:, None])
         return v_rows, q_rows
 
+    def _target_critic_rows(
+        self,
+        data: SequenceSamples,
+        v_rows: th.Tensor,
+        next_actions: th.Tensor,
+        q_rows: th.Tensor | None,
+    ) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        ``min_j Qbar_j`` at ``(s_{i+1}, next_actions)`` on ``v_rows`` and at the stored ``(s_j, a_j)``
+        on ``q_rows``, in one stacked pass of the target critic.
+
+        :return: ``[B, K]`` bootstrap Q-values and ``[B, K]`` ``q_taken`` (``None`` without ``q_rows``),
+            NaN outside their rows
+        """
+        obs_rows, action_rows = [data.next_observations[v_rows]], [next_actions]
+        if q_rows is not None:
+            obs_rows.append(data.observations[q_rows])
+            action_rows.append(data.actions[q_rows])
+        q_values = th.cat(self.critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)  # type: ignore[attr-defined]
+        q_min = th.min(q_values, dim=1).values
+        n_bootstrap = next_actions.shape[0]
+        next_q = scatter_rows(v_rows, q_min[:n_bootstrap])
+        q_taken = None if q_rows is None else scatter_rows(q_rows, q_min[n_bootstrap:])
+        return next_q, q_taken
+
     def _reset_trace_stats(self) -> None:
         self._trace_stats = {"length": [], "coef_sum": 0.0, "coef_count": 0, "p_sum": 0.0, "p_count": 0}
 
@@ -216,6 +241,25 @@ class MultiStepMixin:
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_last_log_prob"]  # type: ignore[misc]
+
+
+def scatter_rows(rows: th.Tensor, values: th.Tensor) -> th.Tensor:
+    """``[B, K, *extra]`` tensor holding ``values`` (``[n, *extra]``) at the ``True`` entries of ``rows`` and NaN elsewhere."""
+    out = th.full((*rows.shape, *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
+    out[rows] = values
+    return out
+
+
+def successor_to_step(mask: th.Tensor, successor_values: th.Tensor) -> th.Tensor:
+    """
+    Re-index per-transition values of the successor ``(s_{i+1}, a_{i+1})``, given on the valid
+    rows ``i`` of ``mask`` (``[n_valid, *extra]``), to step ``j = i + 1``: ``[B, K, *extra]``,
+    NaN at column 0 and wherever no valid row supplies the value.
+    """
+    shifted = scatter_rows(mask, successor_values)
+    out = th.full_like(shifted, float("nan"))
+    out[:, 1:] = shifted[:, :-1]
+    return out
 
 
 def _init_parameters(cls: type) -> set[str]:

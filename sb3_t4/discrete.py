@@ -9,7 +9,7 @@ import torch as th
 from stable_baselines3.common.noise import ActionNoise
 
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.common import MultiStepMixin
+from sb3_t4.common import MultiStepMixin, scatter_rows, successor_to_step
 from sb3_t4.operators import TraceResult, effective_lengths
 
 
@@ -76,10 +76,7 @@ class DiscreteMultiStepMixin(MultiStepMixin):
             n_quantiles = values.shape[1]
             greedy = values.mean(dim=1).argmax(dim=1)  # [n_valid]
             successor = th.roll(actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
-            shifted = th.full((batch, horizon), float("nan"), device=mask.device)
-            shifted[mask] = th.where(successor == greedy, 0.0, -math.inf)
-            log_pi = th.full_like(shifted, float("nan"))
-            log_pi[:, 1:] = shifted[:, :-1]
+            log_pi = successor_to_step(mask, th.where(successor == greedy, 0.0, -math.inf))
             successor_q = _gather_actions(values, successor)  # [n_valid, N]
             bootstrap_all = _gather_actions(values, greedy)  # [n_valid, N]
         log_mu = data.log_probs if op.reads_behaviour else None
@@ -92,15 +89,11 @@ class DiscreteMultiStepMixin(MultiStepMixin):
             values = self._target_values(data.next_observations[v_rows])
             n_quantiles = values.shape[1]
             bootstrap = _gather_actions(values, values.mean(dim=1).argmax(dim=1))
-        next_values = th.full((batch, horizon, n_quantiles), float("nan"), device=mask.device)
-        next_values[v_rows] = bootstrap
+        next_values = scatter_rows(v_rows, bootstrap)  # [B, K, N]
         q_taken = None
         if q_rows is not None:
             assert successor_q is not None
-            shifted_q = th.full_like(next_values, float("nan"))
-            shifted_q[mask] = successor_q
-            q_taken = th.full_like(next_values, float("nan"))
-            q_taken[:, 1:] = shifted_q[:, :-1]
+            q_taken = successor_to_step(mask, successor_q)  # [B, K, N]
 
         def per_quantile(x: th.Tensor) -> th.Tensor:  # [B, K] -> [B * N, K]
             return x.repeat_interleave(n_quantiles, dim=0)

@@ -16,7 +16,7 @@ from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolic
 from torch.nn import functional as F
 
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.common import MultiStepMixin, check_multistep_arguments, operator_class
+from sb3_t4.common import MultiStepMixin, check_multistep_arguments, operator_class, successor_to_step
 from sb3_t4.operators import TraceOperator, TraceResult, effective_lengths
 
 SelfSACMultiStep = TypeVar("SelfSACMultiStep", bound="SACMultiStep")
@@ -178,17 +178,13 @@ class SACMultiStep(MultiStepMixin, SAC):
         """
         op = self.trace_operator
         mask = data.mask > 0  # [B, K]
-        nan = th.full(mask.shape, float("nan"), device=mask.device)
         log_pi = None
         params = None
         if op.reads_target_policy:
             mean, log_std, _ = self.actor.get_action_dist_params(data.next_observations[mask])  # [n_valid, d]
             dist = self.actor.action_dist.proba_distribution(mean, log_std)
             successor_actions = th.roll(data.actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
-            shifted = nan.clone()
-            shifted[mask] = dist.log_prob(successor_actions)  # shifted[b, i] = log pi(a_{i+1} | s_{i+1})
-            log_pi = nan.clone()
-            log_pi[:, 1:] = shifted[:, :-1]
+            log_pi = successor_to_step(mask, dist.log_prob(successor_actions))
             params = (mean, log_std)
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
@@ -201,21 +197,8 @@ class SACMultiStep(MultiStepMixin, SAC):
             keep = v_rows[mask]
             mean_v, log_std_v, dist_kwargs = params[0][keep], params[1][keep], {}
         next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
-
-        obs_rows, action_rows = [data.next_observations[v_rows]], [next_actions]
-        if q_rows is not None:
-            obs_rows.append(data.observations[q_rows])
-            action_rows.append(data.actions[q_rows])
-        q_values = th.cat(self.critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
-        q_min = th.min(q_values, dim=1).values
-        n_bootstrap = next_actions.shape[0]
-
-        next_values = nan.clone()
-        next_values[v_rows] = q_min[:n_bootstrap] - ent_coef * next_log_prob
-        q_taken = None
-        if q_rows is not None:
-            q_taken = nan.clone()
-            q_taken[q_rows] = q_min[n_bootstrap:]
+        next_values, q_taken = self._target_critic_rows(data, v_rows, next_actions, q_rows)
+        next_values[v_rows] -= ent_coef * next_log_prob
         targets = op.returns(data.rewards, data.terminations, data.mask, next_values, q_taken, traces.coefs)
         return TraceResult(targets, effective_lengths(traces.coefs), traces.coefs, traces.disagreement)
 

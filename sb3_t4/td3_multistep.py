@@ -17,7 +17,13 @@ from torch.nn import functional as F
 
 from sb3_t4.behaviour import clipped_gaussian_log_prob
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.common import MultiStepMixin, check_behaviour_noise, check_multistep_arguments, operator_class
+from sb3_t4.common import (
+    MultiStepMixin,
+    check_behaviour_noise,
+    check_multistep_arguments,
+    operator_class,
+    successor_to_step,
+)
 from sb3_t4.operators import TraceOperator, TraceResult, effective_lengths
 
 SelfTD3MultiStep = TypeVar("SelfTD3MultiStep", bound="TD3MultiStep")
@@ -173,16 +179,14 @@ class TD3MultiStep(MultiStepMixin, TD3):
         """
         op = self.trace_operator
         mask = data.mask > 0  # [B, K]
-        nan = th.full(mask.shape, float("nan"), device=mask.device)
         log_pi = None
         target_means = None
         if op.reads_target_policy:
             target_means = self.actor_target(data.next_observations[mask])  # [n_valid, d]
             successor_actions = th.roll(data.actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
-            shifted = nan.clone()
-            shifted[mask] = clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
-            log_pi = nan.clone()
-            log_pi[:, 1:] = shifted[:, :-1]
+            log_pi = successor_to_step(
+                mask, clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
+            )
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
         v_rows, q_rows = self._target_rows(data, traces.coefs)
@@ -194,21 +198,7 @@ class TD3MultiStep(MultiStepMixin, TD3):
         smoothing = th.empty_like(means_v).normal_(0, self.target_policy_noise)
         smoothing = smoothing.clamp(-self.target_noise_clip, self.target_noise_clip)
         next_actions = (means_v + smoothing).clamp(-1, 1)
-
-        obs_rows, action_rows = [data.next_observations[v_rows]], [next_actions]
-        if q_rows is not None:
-            obs_rows.append(data.observations[q_rows])
-            action_rows.append(data.actions[q_rows])
-        q_values = th.cat(self.critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
-        q_min = th.min(q_values, dim=1).values
-        n_bootstrap = next_actions.shape[0]
-
-        next_values = nan.clone()
-        next_values[v_rows] = q_min[:n_bootstrap]
-        q_taken = None
-        if q_rows is not None:
-            q_taken = nan.clone()
-            q_taken[q_rows] = q_min[n_bootstrap:]
+        next_values, q_taken = self._target_critic_rows(data, v_rows, next_actions, q_rows)
         targets = op.returns(data.rewards, data.terminations, data.mask, next_values, q_taken, traces.coefs)
         return TraceResult(targets, effective_lengths(traces.coefs), traces.coefs, traces.disagreement)
 
