@@ -6,9 +6,11 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
 - ``rl_zoo3.utils.ALGOS``: ``sac_t4`` and ``td3_t4`` (:class:`~sb3_t4.SACMultiStep` and
   :class:`~sb3_t4.TD3MultiStep`, whose ``operator`` stays settable) and the baselines with a fixed
   operator ``sac_nstep``, ``sac_pql``, ``sac_retrace``, ``td3_nstep``, ``td3_pql``, ``td3_retrace``
-  (one-step is the zoo's own ``sac``/``td3``);
-- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``: the zoo's SAC/TD3 sampler, unchanged, plus
-  ``cap_length``, ``lambda_`` (operators with traces) and ``disagreement`` (T4);
+  (one-step is the zoo's own ``sac``/``td3``); for discrete actions ``dqn_t4`` and ``qrdqn_t4``
+  (:class:`~sb3_t4.DQNMultiStep` and :class:`~sb3_t4.QRDQNMultiStep`) and ``dqn_nstep``, ``dqn_pql``,
+  ``dqn_retrace``, ``qrdqn_nstep``, ``qrdqn_pql``, ``qrdqn_retrace`` (one-step is ``dqn``/``qrdqn``);
+- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``: the zoo's SAC/TD3/DQN/QR-DQN sampler, unchanged,
+  plus ``cap_length``, ``lambda_`` (operators with traces) and ``disagreement`` (T4);
 - ``rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER``: the zoo's off-policy converter, so that
   ``--trial-id`` re-runs a trial (the trace parameters are stored under their own names);
 - ``rl_zoo3.exp_manager.ExperimentManager``: without ``-conf``, these algorithms read the YAML
@@ -31,12 +33,20 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from sb3_t4.common import operator_class
+from sb3_t4.dqn_multistep import DQNMultiStep
 from sb3_t4.operators import DISAGREEMENTS, OPERATORS, TraceOperator
+from sb3_t4.qrdqn_multistep import QRDQNMultiStep  # sb3-contrib: a dependency of rl-zoo3
 from sb3_t4.sac_multistep import SACMultiStep
 from sb3_t4.td3_multistep import TD3MultiStep
 
 __all__ = [
     "ZOO_ALGOS",
+    "DQNNStep",
+    "DQNPengQLambda",
+    "DQNRetrace",
+    "QRDQNNStep",
+    "QRDQNPengQLambda",
+    "QRDQNRetrace",
     "SACNStep",
     "SACPengQLambda",
     "SACRetrace",
@@ -106,10 +116,52 @@ class TD3Retrace(TD3MultiStep):
         super().__init__(*args, operator=_fixed("td3_retrace", "retrace", operator), **kwargs)
 
 
+class DQNNStep(DQNMultiStep):
+    """:class:`~sb3_t4.DQNMultiStep` with the uncorrected n-step operator (``operator="nstep"``; RL Zoo: ``dqn_nstep``)."""
+
+    def __init__(self, *args: Any, operator: str | TraceOperator = "nstep", **kwargs: Any):
+        super().__init__(*args, operator=_fixed("dqn_nstep", "nstep", operator), **kwargs)
+
+
+class DQNPengQLambda(DQNMultiStep):
+    """:class:`~sb3_t4.DQNMultiStep` with Peng's Q(lambda) (``operator="pql"``; RL Zoo: ``dqn_pql``)."""
+
+    def __init__(self, *args: Any, operator: str | TraceOperator = "pql", **kwargs: Any):
+        super().__init__(*args, operator=_fixed("dqn_pql", "pql", operator), **kwargs)
+
+
+class DQNRetrace(DQNMultiStep):
+    """:class:`~sb3_t4.DQNMultiStep` with Retrace (``operator="retrace"``; RL Zoo: ``dqn_retrace``)."""
+
+    def __init__(self, *args: Any, operator: str | TraceOperator = "retrace", **kwargs: Any):
+        super().__init__(*args, operator=_fixed("dqn_retrace", "retrace", operator), **kwargs)
+
+
+class QRDQNNStep(QRDQNMultiStep):
+    """:class:`~sb3_t4.QRDQNMultiStep` with the uncorrected n-step operator (``operator="nstep"``; RL Zoo: ``qrdqn_nstep``)."""
+
+    def __init__(self, *args: Any, operator: str | TraceOperator = "nstep", **kwargs: Any):
+        super().__init__(*args, operator=_fixed("qrdqn_nstep", "nstep", operator), **kwargs)
+
+
+class QRDQNPengQLambda(QRDQNMultiStep):
+    """:class:`~sb3_t4.QRDQNMultiStep` with Peng's Q(lambda) (``operator="pql"``; RL Zoo: ``qrdqn_pql``)."""
+
+    def __init__(self, *args: Any, operator: str | TraceOperator = "pql", **kwargs: Any):
+        super().__init__(*args, operator=_fixed("qrdqn_pql", "pql", operator), **kwargs)
+
+
+class QRDQNRetrace(QRDQNMultiStep):
+    """:class:`~sb3_t4.QRDQNMultiStep` with Retrace (``operator="retrace"``; RL Zoo: ``qrdqn_retrace``)."""
+
+    def __init__(self, *args: Any, operator: str | TraceOperator = "retrace", **kwargs: Any):
+        super().__init__(*args, operator=_fixed("qrdqn_retrace", "retrace", operator), **kwargs)
+
+
 class ZooAlgo(NamedTuple):
     """One RL Zoo algorithm: its class, the zoo backbone whose sampler/converter it extends, its default operator."""
 
-    cls: type[SACMultiStep] | type[TD3MultiStep]
+    cls: type[SACMultiStep] | type[TD3MultiStep] | type[DQNMultiStep] | type[QRDQNMultiStep]
     backbone: str
     operator: str
 
@@ -124,6 +176,14 @@ ZOO_ALGOS: dict[str, ZooAlgo] = {
     "td3_nstep": ZooAlgo(TD3NStep, "td3", "nstep"),
     "td3_pql": ZooAlgo(TD3PengQLambda, "td3", "pql"),
     "td3_retrace": ZooAlgo(TD3Retrace, "td3", "retrace"),
+    "dqn_t4": ZooAlgo(DQNMultiStep, "dqn", "t4"),
+    "dqn_nstep": ZooAlgo(DQNNStep, "dqn", "nstep"),
+    "dqn_pql": ZooAlgo(DQNPengQLambda, "dqn", "pql"),
+    "dqn_retrace": ZooAlgo(DQNRetrace, "dqn", "retrace"),
+    "qrdqn_t4": ZooAlgo(QRDQNMultiStep, "qrdqn", "t4"),
+    "qrdqn_nstep": ZooAlgo(QRDQNNStep, "qrdqn", "nstep"),
+    "qrdqn_pql": ZooAlgo(QRDQNPengQLambda, "qrdqn", "pql"),
+    "qrdqn_retrace": ZooAlgo(QRDQNRetrace, "qrdqn", "retrace"),
 }
 
 # ---------------------------------------------------------------------------------- packaged hyperparameters
@@ -173,7 +233,7 @@ def sample_trace_params(trial: Any, operator: str) -> dict[str, Any]:
 def sample_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict, *, algo: str) -> dict[str, Any]:
     """
     Sampler for a zoo algorithm of sb3_t4: the backbone's parameters exactly as the zoo samples them
-    (``HYPERPARAMS_SAMPLER["sac"]`` or ``["td3"]``), plus :func:`sample_trace_params`.
+    (``HYPERPARAMS_SAMPLER["sac"]``, ``["td3"]``, ``["dqn"]`` or ``["qrdqn"]``), plus :func:`sample_trace_params`.
     """
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 

@@ -4,7 +4,8 @@ RL Zoo and Optuna: the literal zoo commands in subprocesses (tiny budgets), the 
 The subprocess tests need the package installed with its hook (``pip install -e ".[tests]"``); every
 one runs in a temporary folder with ``OMP_NUM_THREADS=1`` and overrides ``learning_starts`` (the
 YAML's 10000 would mean no update at these budgets) and, where the sampler does not choose it, the
-network size.
+network size. Continuous algorithms (SAC/TD3 backbones) run on Pendulum-v1, discrete ones (DQN/QR-DQN)
+on CartPole-v1.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import yaml
 
 import sb3_t4
 import sb3_t4_zoo_hook
-from sb3_t4.zoo import ZOO_ALGOS, SACNStep, TD3Retrace, hyperparams_dir, hyperparams_path, register
+from sb3_t4.zoo import ZOO_ALGOS, DQNPengQLambda, QRDQNNStep, SACNStep, TD3Retrace, hyperparams_dir, hyperparams_path, register
 
 pytest.importorskip("rl_zoo3")
 optuna = pytest.importorskip("optuna")
@@ -34,6 +35,11 @@ LEARNING_STARTS = "learning_starts:100"
 TINY_NET = "policy_kwargs:dict(net_arch=[32])"
 MUJOCO = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
 OTHER_ENVS = ("InvertedPendulum-v5", "Pendulum-v1", "LunarLanderContinuous-v3", "default")
+CONTINUOUS = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone in ("sac", "td3"))
+DISCRETE = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone in ("dqn", "qrdqn"))
+ATARI = ("PongNoFrameskip-v4", "BreakoutNoFrameskip-v4")
+CLASSIC_CONTROL = ("CartPole-v1", "LunarLander-v3", "MountainCar-v0", "Acrobot-v1")
+TRACE_KEYS = ("operator", "cap_length", "lambda_", "disagreement")
 
 
 def environment(**extra: str) -> dict[str, str]:
@@ -52,6 +58,21 @@ def python(*args: str, cwd: Path, check: bool = True, **extra_env: str) -> subpr
             f"python {' '.join(args)} exited with {result.returncode}:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
         )
     return result
+
+
+def python_concurrently(*commands: list[str], cwd: Path) -> list[str]:
+    """``python COMMAND`` for each command, all at once; fail unless every one exits with 0; their outputs."""
+    workers = [
+        subprocess.Popen(
+            [sys.executable, *command], cwd=cwd, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for command in commands
+    ]
+    outputs = [worker.communicate(timeout=TIMEOUT)[0] for worker in workers]
+    for command, worker, output in zip(commands, workers, outputs, strict=True):
+        if worker.returncode != 0:
+            pytest.fail(f"python {' '.join(command)} exited with {worker.returncode}:\n{output[-3000:]}")
+    return outputs
 
 
 def run_dir(log_folder: Path, algo: str, env_id: str, run: int = 1) -> Path:
@@ -78,11 +99,17 @@ def as_cli(params: dict[str, object]) -> list[str]:
     return [f"{key}:{value!r}" for key, value in params.items()]
 
 
-def check_model(path: Path, algo: str, operator: str, params: dict[str, object]) -> None:
+def check_model(path: Path, algo: str, operator: str, params: dict[str, object]):
     model = ZOO_ALGOS[algo].cls.load(path, device="cpu")
     assert model.trace_operator.name == operator
     for key, value in params.items():
         assert getattr(model, key) == value, key
+    return model
+
+
+def env_of(algo: str) -> str:
+    """The small task of the subprocess tests: Pendulum-v1 for SAC/TD3, CartPole-v1 for DQN/QR-DQN."""
+    return "CartPole-v1" if algo in DISCRETE else "Pendulum-v1"
 
 
 # ---------------------------------------------------------------------------------- the import hook
@@ -159,7 +186,7 @@ def test_register_is_idempotent():
 # ---------------------------------------------------------------------------------- packaged YAML
 
 
-@pytest.mark.parametrize("algo", sorted(ZOO_ALGOS))
+@pytest.mark.parametrize("algo", CONTINUOUS)
 def test_packaged_yaml_has_the_papers_values(algo):
     zoo_algo = ZOO_ALGOS[algo]
     path = hyperparams_path(algo)
@@ -192,6 +219,28 @@ def test_packaged_yaml_has_the_papers_values(algo):
         assert config[env_id]["operator"] == zoo_algo.operator
         assert ("disagreement" in config[env_id]) == (zoo_algo.operator == "t4")
         assert "n_timesteps" in config[env_id] and config[env_id]["policy"] == "MlpPolicy"
+
+
+@pytest.mark.parametrize("algo", DISCRETE)
+def test_discrete_yaml_is_the_zoos_plus_the_trace_parameters(algo):
+    """Every entry of ``dqn_*.yml``/``qrdqn_*.yml`` is the zoo's own ``dqn.yml``/``qrdqn.yml`` one plus K=5 and lambda."""
+    zoo_algo = ZOO_ALGOS[algo]
+    config = yaml.safe_load(hyperparams_path(algo).read_text())
+    zoo_path = Path(importlib.import_module("rl_zoo3").__file__).parent / "hyperparams" / f"{zoo_algo.backbone}.yml"
+    zoo_config = yaml.safe_load(zoo_path.read_text())
+    assert set(config) == {"atari", "default", *ATARI, *CLASSIC_CONTROL}
+    for env_id, entry in config.items():
+        zoo_entry = zoo_config["atari" if env_id in ATARI else env_id]
+        assert {key: value for key, value in entry.items() if key not in TRACE_KEYS} == zoo_entry, env_id
+        assert entry["operator"] == zoo_algo.operator
+        if env_id == "default":
+            continue
+        assert entry["cap_length"] == 5
+        assert entry["lambda_"] == (1.0 if env_id in ("atari", *ATARI) else 0.7), env_id  # Atari: the paper's D.2
+        assert entry.get("disagreement") == ("paper" if zoo_algo.operator == "t4" else None)
+    for env_id in ("atari", *ATARI):
+        assert config[env_id]["policy"] == "CnnPolicy" and config[env_id]["frame_stack"] == 4
+        assert config[env_id]["env_wrapper"] == ["stable_baselines3.common.atari_wrappers.AtariWrapper"]
 
 
 def test_yaml_lookup_defaults_to_the_package_and_conf_wins(tmp_path):
@@ -255,20 +304,25 @@ def test_sampler_extends_the_zoos_and_the_converter_replays_it(algo):
     for key, value in sampled.items():
         if key != "action_noise":
             assert converted[key] == value, key
-    model = zoo_algo.cls("MlpPolicy", "Pendulum-v1", buffer_size=1_000, device="cpu", **sampled)
+    model = zoo_algo.cls("MlpPolicy", env_of(algo), buffer_size=1_000, device="cpu", **sampled)
     assert model.trace_operator.name == zoo_algo.operator and model.cap_length == sampled["cap_length"]
+    if zoo_algo.backbone == "qrdqn":  # the zoo's QR-DQN sampler: the DQN one plus n_quantiles
+        assert model.policy.n_quantiles == trial.params["n_quantiles"]
 
 
 def test_fixed_operator_baselines_refuse_another_operator():
     with pytest.raises(ValueError, match="sac_nstep fixes operator='nstep'"):
         SACNStep("MlpPolicy", "Pendulum-v1", operator="t4")
     assert TD3Retrace("MlpPolicy", "Pendulum-v1", buffer_size=1_000).trace_operator.name == "retrace"
+    with pytest.raises(ValueError, match=r"qrdqn_nstep fixes operator='nstep'.*qrdqn_t4"):
+        QRDQNNStep("MlpPolicy", "CartPole-v1", operator="retrace")
+    assert DQNPengQLambda("MlpPolicy", "CartPole-v1", buffer_size=1_000).trace_operator.name == "pql"
 
 
 # ---------------------------------------------------------------------------------- the literal zoo commands
 
 
-@pytest.mark.parametrize("algo", sorted(ZOO_ALGOS))
+@pytest.mark.parametrize("algo", CONTINUOUS)
 def test_zoo_train_then_enjoy(algo, tmp_path):
     """``python -m rl_zoo3.train --algo ALGO`` leaves a model that ``python -m rl_zoo3.enjoy`` loads."""
     params = trace_params(algo)
@@ -279,6 +333,53 @@ def test_zoo_train_then_enjoy(algo, tmp_path):
     assert saved_config(run, "Pendulum-v1")["operator"] == ZOO_ALGOS[algo].operator
     enjoyed = python(*f"-m rl_zoo3.enjoy --algo {algo} --env Pendulum-v1 -f logs/ --no-render -n 200".split(), cwd=tmp_path)
     assert "Episode Reward" in enjoyed.stdout
+
+
+@pytest.mark.parametrize("backbone", ["dqn", "qrdqn"])
+def test_discrete_zoo_train_then_enjoy(backbone, tmp_path):
+    """The same for ``<backbone>_t4``, ``_nstep``, ``_pql``, ``_retrace`` on CartPole-v1, the four at once (to save time)."""
+    algos = [algo for algo in DISCRETE if ZOO_ALGOS[algo].backbone == backbone]
+    # the YAML's train_freq 256 / gradient_steps 128 would be 128 updates of a [256, 256] network: smaller here
+    small = [LEARNING_STARTS.replace("100", "50"), TINY_NET, "train_freq:50", "gradient_steps:2", "batch_size:16"]
+    command = "-m rl_zoo3.train --env CartPole-v1 -n 200 --seed 0 -f logs --eval-freq -1 --algo"
+    python_concurrently(
+        *[[*command.split(), algo, "-params", *small, *as_cli(trace_params(algo))] for algo in algos], cwd=tmp_path
+    )
+    for algo in algos:
+        run = run_dir(tmp_path / "logs", algo, "CartPole-v1")
+        model = check_model(run / "CartPole-v1.zip", algo, ZOO_ALGOS[algo].operator, trace_params(algo))
+        assert model._n_updates > 0 and model.exploration_final_eps == 0.04  # trained; the YAML's other keys kept
+        assert saved_config(run, "CartPole-v1")["operator"] == ZOO_ALGOS[algo].operator
+    # CartPole-v1 truncates at 500 steps: -n 500 ends at least one episode
+    command = "-m rl_zoo3.enjoy --env CartPole-v1 -f logs/ --no-render -n 500 --algo"
+    for algo, enjoyed in zip(
+        algos, python_concurrently(*[[*command.split(), algo] for algo in algos], cwd=tmp_path), strict=True
+    ):
+        assert f"Loading {Path('logs') / algo / 'CartPole-v1_1' / 'CartPole-v1.zip'}" in enjoyed
+        assert "Episode Reward" in enjoyed
+
+
+@pytest.mark.slow
+def test_atari_pong_train_then_enjoy(tmp_path):
+    """
+    The Atari YAML, CnnPolicy and the zoo's wrapper; needs ``ale-py`` (whose wheel ships the ROMs) and
+    OpenCV, which are not test dependencies: marked slow, so only a full ``pytest`` run on a machine
+    with both reaches it.
+    """
+    pytest.importorskip("ale_py")
+    pytest.importorskip("cv2")
+    command = "-m rl_zoo3.train --algo dqn_t4 --env PongNoFrameskip-v4 -n 200 --seed 0 -f logs --eval-freq -1 -params"
+    python(*command.split(), "learning_starts:50", "buffer_size:1000", cwd=tmp_path)
+    run = run_dir(tmp_path / "logs", "dqn_t4", "PongNoFrameskip-v4")
+    model = check_model(run / "PongNoFrameskip-v4.zip", "dqn_t4", "t4", {"cap_length": 5, "lambda_": 1.0})
+    assert model._n_updates > 0 and model.observation_space.shape == (4, 84, 84)  # 4 stacked 84x84 frames, transposed
+    assert type(model.policy).__name__ == "CnnPolicy"
+    config = saved_config(run, "PongNoFrameskip-v4")
+    assert config["env_wrapper"] == ["stable_baselines3.common.atari_wrappers.AtariWrapper"] and config["frame_stack"] == 4
+    enjoyed = python(
+        *"-m rl_zoo3.enjoy --algo dqn_t4 --env PongNoFrameskip-v4 -f logs/ --no-render -n 50".split(), cwd=tmp_path
+    )
+    assert f"Loading {Path('logs') / 'dqn_t4' / 'PongNoFrameskip-v4_1' / 'PongNoFrameskip-v4.zip'}" in enjoyed.stdout
 
 
 def test_literal_walker2d_train_with_the_usual_flags_then_enjoy(tmp_path):
@@ -321,6 +422,19 @@ def test_literal_optimize_finishes_and_writes_its_report(tmp_path):
         assert 0.0 <= float(row["params_lambda_"]) <= 1.0
         assert 2 <= int(row["params_cap_length"]) <= 10 and row["params_disagreement"] in ("paper", "coupling")
         assert row["params_learning_rate"] and row["params_batch_size_pow"]  # the zoo's own SAC sampler
+
+
+def test_literal_discrete_optimize_finishes_and_writes_its_report(tmp_path):
+    command = (
+        "-m rl_zoo3.train --algo dqn_t4 --env CartPole-v1 -optimize --n-trials 2 -n 150 -f logs --seed 0 --eval-episodes 1"
+    )
+    python(*command.split(), "-params", LEARNING_STARTS.replace("100", "50"), cwd=tmp_path)
+    rows = report(tmp_path / "logs", "dqn_t4")
+    assert len(rows) == 2 and {row["state"] for row in rows} == {"COMPLETE"}
+    for row in rows:
+        assert 0.0 <= float(row["params_lambda_"]) <= 1.0
+        assert 2 <= int(row["params_cap_length"]) <= 10 and row["params_disagreement"] in ("paper", "coupling")
+        assert row["params_target_update_interval"] and row["params_subsample_steps"]  # the zoo's own DQN sampler
 
 
 def test_two_workers_share_one_study_and_trial_id_replays_a_trial(tmp_path):
