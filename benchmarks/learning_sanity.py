@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     for algo in ALGOS:
         n_pass = sum(passes(r) for r in results if r["algo"] == algo)
         verdicts[algo] = (n_pass, n_pass >= args.min_seeds)
-    at = " and ".join(f"{p // 1000}k" for p in args.criterion_at)
+    at = " and ".join(f"{p / 1000:g}k" for p in args.criterion_at)
     md = [
         f"# Learning sanity: SACMultiStep t4 vs SB3 SAC on {args.env}",
         "",
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     md += ["", "## Mean evaluation return per seed (std over the episodes in brackets)", ""]
     md.append(
         "| algorithm | seed | "
-        + " | ".join(f"{p // 1000}k" for p in eval_at)
+        + " | ".join(f"{p / 1000:g}k" for p in eval_at)
         + f" | > {args.threshold:g} at {at} | trace length (last chunk) | p (last chunk) | wall s |"
     )
     md.append("|---|---:|" + "---:|" * len(eval_at) + ":---:|---:|---:|---:|")

@@ -410,7 +410,7 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
         f"- CPU: {cpu_model()}; `torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
         "device cpu; the machine was shared with other jobs during the run, so absolute speeds are noisy: "
-        "read the ratios, each computed within one repeat",
+        "read the ratios, each computed within one round",
         f"- env {args.env}; one gradient step per env step (`train_freq=1`, `gradient_steps=1`); "
         "`net_arch=[256, 256]` for actor and critics of every row (SB3's default MLP for SAC; SB3's TD3 default is "
         "[400, 300], replaced by [256, 256] so that both backbones match the paper's networks); "
@@ -429,6 +429,8 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         "(a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s)",
         "- goals (issue): nstep <= 1.1 at both sizes; pql, retrace, t4 <= 1.6 at batch 100 and <= 1.9 at batch 256 "
         '(t4 coupling held to t4\'s goal); "goal met" is given for the env-steps ratio and for the gradient-step ratio',
+        "- non-train ms/env step: median learn time per env step minus median train time per gradient step (acting, "
+        "env stepping, storing, logging); a difference of medians, so noisy (it can even come out negative)",
         "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
         "(coef: `train/trace_coef`, p: `train/disagreement`, T4 only)",
         f"- total wall time of the run: {elapsed / 60:.1f} min",
