@@ -1,0 +1,105 @@
+"""
+Benchmarks of sb3_t4 through RL Zoo: run a preset, then analyse its logs.
+
+    python -m sb3_t4.experiments run --preset quick --n-jobs 2            # resumable: finished runs are skipped
+    python -m sb3_t4.experiments analyze --log-dir logs/benchmark/quick --out benchmarks/quick
+    python -m sb3_t4.experiments list                                     # presets, run counts, estimated cost
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import signal
+import sys
+from pathlib import Path
+
+from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
+
+
+def _param(text: str) -> tuple[str, str]:
+    if ":" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY:VALUE (as RL Zoo's -params), got {text!r}")
+    key, value = text.split(":", 1)
+    return key, value
+
+
+def _sigterm(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="python -m sb3_t4.experiments", description=__doc__.strip().splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    run = commands.add_parser("run", help="train every (variant, env, seed) of a preset through RL Zoo")
+    run.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    run.add_argument("--log-dir", default="logs/benchmark", help="root of the run folders (default: logs/benchmark)")
+    run.add_argument("--n-jobs", type=int, default=1, help="parallel worker processes")
+    run.add_argument("--variants", nargs="+", help="only these variants of the preset")
+    run.add_argument("--envs", nargs="+", help="only these envs of the preset")
+    run.add_argument("--seeds", nargs="+", type=int, help="these seeds instead of the preset's")
+    run.add_argument("--steps", type=int, help="override the steps of every env (a different spec: use another --log-dir)")
+    run.add_argument("--eval-freq", type=int, help="override the evaluation frequency of every env")
+    run.add_argument("--eval-episodes", type=int, help="override the evaluation episodes of every env")
+    run.add_argument("--params", nargs="+", type=_param, default=[], help="extra -params KEY:VALUE for every run")
+    run.add_argument("--progress-interval", type=float, default=15.0, help="seconds between progress lines")
+    run.add_argument("--dry-run", action="store_true", help="print the zoo commands, run nothing")
+
+    analyze = commands.add_parser("analyze", help="report, CSVs and PNGs from the run folders (any subset)")
+    analyze.add_argument("--log-dir", default="logs/benchmark", help="a folder holding run folders (searched recursively)")
+    analyze.add_argument("--out", default="reports/benchmark", help="where report.md, the CSVs and PNGs go")
+    analyze.add_argument("--preset", help="only runs of this preset (default: every preset found)")
+    analyze.add_argument("--reps", type=int, default=2000, help="bootstrap resamples for the CIs")
+    analyze.add_argument("--random-episodes", type=int, default=100, help="episodes of the uniform-random reference")
+    analyze.add_argument("--title", default=None)
+    analyze.add_argument("--notes", type=Path, help="a Markdown file inserted at the top of the report")
+
+    commands.add_parser("list", help="the presets, their run counts and estimated CPU cost")
+
+    args = parser.parse_args(argv)
+    command_line = "python -m sb3_t4.experiments " + " ".join(shlex.quote(arg) for arg in argv)
+    if args.command == "list":
+        for name, preset in PRESETS.items():
+            cost = estimate_cost(preset)
+            print(f"{name}: {cost['runs']} runs, {cost['env_steps']:.3g} env steps, ~{cost['core_hours']:.3g} CPU core-hours")
+            print(f"    {preset.description}")
+        return 0
+    if args.command == "run":
+        from sb3_t4.experiments.runner import run_preset
+
+        preset = get_preset(args.preset).select(
+            variants=args.variants,
+            envs=args.envs,
+            seeds=args.seeds,
+            steps=args.steps,
+            eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes,
+            params=args.params,
+        )
+        signal.signal(signal.SIGTERM, _sigterm)
+        try:
+            result = run_preset(
+                preset, args.log_dir, n_jobs=args.n_jobs, progress_interval=args.progress_interval, dry_run=args.dry_run
+            )
+        except KeyboardInterrupt:
+            return 130
+        return 1 if result["failed"] else 0
+    from sb3_t4.experiments.analysis import analyze as run_analysis
+
+    run_analysis(
+        Path(args.log_dir),
+        Path(args.out),
+        preset=args.preset,
+        reps=args.reps,
+        random_episodes=args.random_episodes,
+        command=command_line,
+        title=args.title,
+        notes=args.notes.read_text() if args.notes else None,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,284 @@
+"""
+Benchmark presets: which variants (an RL Zoo ``--algo`` plus ``-params``) run on which environments, how long, how often
+they are evaluated, with which seeds.
+
+Every run goes through RL Zoo's training with the YAML of its algorithm (``hyperparams/<algo>.yml`` of sb3_t4; the
+one-step ``sac``/``td3`` baselines take the same entry with the trace keys removed, see
+:func:`sb3_t4.experiments.runner.baseline_config`), so that a preset only states its *budget* overrides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Sequence
+
+__all__ = ["PRESETS", "EnvBudget", "Preset", "Variant", "cap_variants", "estimate_cost", "get_preset"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """
+    One configuration: an RL Zoo algorithm and its ``-params`` overrides.
+
+    :param name: unique key (the run folder's name, the label in tables and plots)
+    :param algo: RL Zoo ``--algo`` (``sac``, ``td3``, ``sac_t4``, ``sac_nstep``, ...)
+    :param params: ``-params`` overrides, each value a Python expression as RL Zoo evaluates it
+        (strings need inner quotes: ``{"disagreement": "'coupling'"}``)
+    :param label: human-readable name for plots
+    """
+
+    name: str
+    algo: str
+    params: tuple[tuple[str, str], ...] = ()
+    label: str = ""
+
+    @property
+    def backbone(self) -> str:
+        return self.algo.split("_")[0]
+
+    @property
+    def display(self) -> str:
+        return self.label or self.name
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvBudget:
+    """
+    An environment with its budget in a preset.
+
+    :param env: Gymnasium id
+    :param steps: environment steps per run (RL Zoo ``-n``)
+    :param eval_freq: evaluate every that many steps (RL Zoo ``--eval-freq``)
+    :param eval_episodes: episodes per evaluation (RL Zoo ``--eval-episodes``)
+    :param params: ``-params`` overrides applied to every variant on this env (before the variant's own)
+    """
+
+    env: str
+    steps: int
+    eval_freq: int
+    eval_episodes: int = 5
+    params: tuple[tuple[str, str], ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """A named benchmark: variants x envs x seeds, with a description and (optionally) a cost estimate."""
+
+    name: str
+    description: str
+    variants: tuple[Variant, ...]
+    envs: tuple[EnvBudget, ...]
+    seeds: tuple[int, ...]
+    #: ``name -> variant names``: variants compared in the report with T4 (``t4`` is compared with each ``baselines``)
+    t4: tuple[str, ...] = ()
+    baselines: tuple[str, ...] = ()
+
+    def variant(self, name: str) -> Variant:
+        for variant in self.variants:
+            if variant.name == name:
+                return variant
+        raise KeyError(f"Preset {self.name!r} has no variant {name!r}: {[v.name for v in self.variants]}")
+
+    def select(
+        self,
+        variants: Iterable[str] | None = None,
+        envs: Iterable[str] | None = None,
+        seeds: Sequence[int] | None = None,
+        steps: int | None = None,
+        eval_freq: int | None = None,
+        eval_episodes: int | None = None,
+        params: Sequence[tuple[str, str]] = (),
+    ) -> Preset:
+        """A copy restricted to some variants/envs, with other seeds, or with a budget or ``-params`` override."""
+        chosen = self.variants if variants is None else tuple(self.variant(name) for name in variants)
+        env_list = self.envs
+        if envs is not None:
+            wanted = list(envs)
+            unknown = set(wanted) - {budget.env for budget in self.envs}
+            if unknown:
+                raise KeyError(f"Preset {self.name!r} has no env {sorted(unknown)}: {[b.env for b in self.envs]}")
+            env_list = tuple(budget for budget in self.envs if budget.env in wanted)
+        replaced = []
+        for budget in env_list:
+            changes: dict = {}
+            if steps is not None:
+                changes["steps"] = steps
+            if eval_freq is not None:
+                changes["eval_freq"] = eval_freq
+            if eval_episodes is not None:
+                changes["eval_episodes"] = eval_episodes
+            if params:
+                changes["params"] = tuple(budget.params) + tuple(params)
+            replaced.append(dataclasses.replace(budget, **changes))
+        return dataclasses.replace(
+            self,
+            variants=chosen,
+            envs=tuple(replaced),
+            seeds=self.seeds if seeds is None else tuple(seeds),
+            t4=tuple(name for name in self.t4 if name in {v.name for v in chosen}),
+            baselines=tuple(name for name in self.baselines if name in {v.name for v in chosen}),
+        )
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.variants) * len(self.envs) * len(self.seeds)
+
+    @property
+    def total_steps(self) -> int:
+        return len(self.variants) * len(self.seeds) * sum(budget.steps for budget in self.envs)
+
+
+def _params(**params: str) -> tuple[tuple[str, str], ...]:
+    return tuple(params.items())
+
+
+def _operators(backbone: str) -> tuple[Variant, ...]:
+    """One-step, SB3's n_steps=5 (SAC/TD3's own n-step), nstep, pql, retrace, T4 (paper proxy), T4 (coupling proxy)."""
+    upper = backbone.upper()
+    return (
+        Variant(backbone, backbone, label=f"{upper} (one-step)"),
+        Variant(f"{backbone}_n5", backbone, _params(n_steps="5"), label=f"{upper} SB3 n_steps=5"),
+        Variant(f"{backbone}_nstep", f"{backbone}_nstep", label=f"{upper}-nstep"),
+        Variant(f"{backbone}_pql", f"{backbone}_pql", label=f"{upper}-PQL"),
+        Variant(f"{backbone}_retrace", f"{backbone}_retrace", label=f"{upper}-Retrace"),
+        Variant(f"{backbone}_t4", f"{backbone}_t4", _params(disagreement="'paper'"), label=f"{upper}-T4 (paper p)"),
+        Variant(
+            f"{backbone}_t4_coupling", f"{backbone}_t4", _params(disagreement="'coupling'"), label=f"{upper}-T4 (coupling p)"
+        ),
+    )
+
+
+def cap_variants(backbone: str = "sac", caps: Sequence[int] = (3, 5, 10, 20)) -> tuple[Variant, ...]:
+    """The cap-length ablation (the paper's Figure 1a): ``cap_length`` in ``caps`` for t4, pql and nstep."""
+    upper = backbone.upper()
+    variants = []
+    for operator, label in (("t4", "T4"), ("pql", "PQL"), ("nstep", "nstep")):
+        for cap in caps:
+            variants.append(
+                Variant(
+                    f"{backbone}_{operator}_cap{cap}",
+                    f"{backbone}_{operator}",
+                    _params(cap_length=str(cap)),
+                    label=f"{upper}-{label} K={cap}",
+                )
+            )
+    return tuple(variants)
+
+
+MUJOCO = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
+
+_SAC_NAMES = tuple(variant.name for variant in _operators("sac"))
+
+PRESETS: dict[str, Preset] = {
+    "quick": Preset(
+        name="quick",
+        description=(
+            "CPU-sized: Pendulum-v1 (4k steps) and InvertedPendulum-v5 (6k steps), 3 seeds, the seven SAC configurations "
+            "(one-step SAC, SB3's n_steps=5 SAC, nstep, Peng's Q(lambda), Retrace, T4 with each disagreement proxy), "
+            "YAML hyperparameters unchanged (budgets only). Measured: 52 minutes with 2 workers on a shared 2-core CPU."
+        ),
+        variants=_operators("sac"),
+        envs=(
+            EnvBudget("Pendulum-v1", steps=4_000, eval_freq=500, eval_episodes=5),
+            EnvBudget("InvertedPendulum-v5", steps=6_000, eval_freq=1_000, eval_episodes=5),
+        ),
+        seeds=(0, 1, 2),
+        t4=("sac_t4", "sac_t4_coupling"),
+        baselines=("sac", "sac_n5", "sac_nstep", "sac_pql", "sac_retrace"),
+    ),
+    "ablation": Preset(
+        name="ablation",
+        description=(
+            "CPU-sized cap-length ablation (Figure 1a): cap_length in {3, 5, 10, 20} for SAC-T4, SAC-PQL and SAC-nstep "
+            "on Pendulum-v1 (4k steps) and InvertedPendulum-v5 (6k steps), 3 seeds (72 runs, about 70-90 minutes with 2 "
+            "workers on a 2-core CPU by the estimate below; likely 2-3 hours on a shared one, as quick ran ~2.4x slower)."
+        ),
+        variants=cap_variants("sac"),
+        envs=(
+            EnvBudget("Pendulum-v1", steps=4_000, eval_freq=500, eval_episodes=5),
+            EnvBudget("InvertedPendulum-v5", steps=6_000, eval_freq=1_000, eval_episodes=5),
+        ),
+        seeds=(0, 1, 2),
+        t4=("sac_t4_cap5",),
+        baselines=("sac_pql_cap5", "sac_nstep_cap5"),
+    ),
+    "paper": Preset(
+        name="paper",
+        description=(
+            "The paper's protocol (Section 5, Appendix D.1): Hopper, HalfCheetah, Walker2d, Ant, Humanoid (-v5) at 1M steps, "
+            "10 seeds, SAC and TD3 backbones with one-step, SB3 n_steps=5, nstep, PQL, Retrace and T4 (both proxies), "
+            "plus the SAC cap-length ablation (cap 3, 10, 20 for t4, pql and nstep; cap 5 is the main runs) on Hopper-v5; "
+            "evaluation every 5000 steps, 10 episodes. See estimate_cost() for its price."
+        ),
+        variants=_operators("sac") + _operators("td3") + tuple(v for v in cap_variants("sac") if not v.name.endswith("cap5")),
+        envs=tuple(EnvBudget(env, steps=1_000_000, eval_freq=5_000, eval_episodes=10) for env in MUJOCO),
+        seeds=tuple(range(10)),
+        t4=("sac_t4", "sac_t4_coupling", "td3_t4", "td3_t4_coupling"),
+        baselines=tuple(v.name for v in _operators("sac") + _operators("td3") if "t4" not in v.name),
+    ),
+}
+
+#: The paper preset's cap ablation runs on Hopper only (Figure 1a); the runner skips these variants elsewhere.
+ENV_ONLY: dict[str, dict[str, tuple[str, ...]]] = {
+    "paper": {v.name: ("Hopper-v5",) for v in cap_variants("sac") if not v.name.endswith("cap5")},
+}
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise KeyError(f"Unknown preset {name!r}: expected one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+#: Measured single-thread env steps/s on this project's 2-core Xeon (benchmarks/speed.md, Hopper-v5, batch 100,
+#: net [256, 256], one gradient step per env step), used by :func:`estimate_cost`.
+STEPS_PER_SECOND = {
+    "sac": 110.8,
+    "sac_n5": 114.1,
+    "sac_nstep": 100.1,
+    "sac_pql": 81.0,
+    "sac_retrace": 70.2,
+    "sac_t4": 70.5,
+    "sac_t4_coupling": 81.2,
+    "td3": 180.0,
+    "td3_n5": 174.7,
+    "td3_nstep": 148.5,
+    "td3_pql": 118.8,
+    "td3_retrace": 93.3,
+    "td3_t4": 99.5,
+    "td3_t4_coupling": 98.1,
+}
+
+
+def runs_of(preset: Preset) -> list[tuple[Variant, EnvBudget, int]]:
+    """Every (variant, env, seed) of a preset, seed-major (a partial benchmark holds complete seeds first)."""
+    only = ENV_ONLY.get(preset.name, {})
+    runs = []
+    for seed in preset.seeds:
+        for budget in preset.envs:
+            for variant in preset.variants:
+                if variant.name in only and budget.env not in only[variant.name]:
+                    continue
+                runs.append((variant, budget, seed))
+    return runs
+
+
+def estimate_cost(preset: Preset, humanoid_factor: float = 1.6, eval_overhead: float = 1.05) -> dict[str, float]:
+    """
+    Rough CPU cost of a preset: sum over its runs of ``steps / steps_per_second`` of the variant (Hopper-v5 speeds of
+    benchmarks/speed.md on one core; cap-ablation variants at their operator's speed, times ``cap/5`` for the
+    operators whose cost grows with the segment), Humanoid ``humanoid_factor`` times slower, plus ``eval_overhead``.
+
+    :return: ``{"runs", "env_steps", "core_hours"}``
+    """
+    seconds = 0.0
+    runs = runs_of(preset)
+    for variant, budget, _ in runs:
+        base = variant.name.split("_cap")[0]
+        speed = STEPS_PER_SECOND.get(base, STEPS_PER_SECOND.get(variant.algo, 80.0))
+        if "_cap" in variant.name:
+            cap = int(variant.name.split("_cap")[1])
+            speed = speed / max(1.0, cap / 5)
+        factor = humanoid_factor if budget.env.startswith("Humanoid") else 1.0
+        seconds += budget.steps / speed * factor * eval_overhead
+    return {"runs": len(runs), "env_steps": float(sum(b.steps for _, b, _ in runs)), "core_hours": seconds / 3600}

@@ -1,0 +1,80 @@
+"""
+Reference scores for min-max normalisation, ``(score - random) / (expert - random)``.
+
+- MuJoCo: the paper's Table 4 (Appendix D.1). Hopper, HalfCheetah, Walker2d and Ant are D4RL's reference scores,
+  which D4RL set on the **-v2** tasks (mujoco-py); we apply them unchanged to the -v5 tasks that we run. Humanoid
+  is not in D4RL: Table 4's Humanoid row (random 78.85, expert 9024.95) follows Minari, as Appendix D.1 states, and
+  is the one used here.
+- Tasks outside Table 4: the random score is *measured* (a uniform-random policy, :func:`measure_random`), and the
+  expert score is stated: Pendulum-v1 uses RL Zoo's benchmark of its SAC agent (``benchmark.md``: -156.995 +- 88.714
+  over 750 episodes, 20k training steps); InvertedPendulum-v5 uses its maximum return, 1000 (reward 1 per step,
+  episodes truncated at 1000 steps; RL Zoo's benchmark has no SAC InvertedPendulum entry).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = ["REFERENCES", "Reference", "measure_random", "normalise", "reference_for"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """Random and expert returns of a task, and where each comes from."""
+
+    random: float | None
+    expert: float
+    random_source: str
+    expert_source: str
+
+
+_D4RL = "D4RL (set on the -v2 task), via the paper's Table 4"
+_MINARI = "Minari, via the paper's Table 4 (D4RL has no Humanoid)"
+
+#: Task family (the id without its version) -> reference. ``random=None``: measured at analysis time.
+REFERENCES: dict[str, Reference] = {
+    "Hopper": Reference(-20.27, 3234.3, _D4RL, _D4RL),
+    "HalfCheetah": Reference(-280.18, 12135.0, _D4RL, _D4RL),
+    "Walker2d": Reference(1.63, 4592.3, _D4RL, _D4RL),
+    "Ant": Reference(-325.6, 3879.7, _D4RL, _D4RL),
+    "Humanoid": Reference(78.85, 9024.95, _MINARI, _MINARI),
+    "Pendulum": Reference(
+        None, -156.995, "measured: uniform-random policy", "RL Zoo benchmark.md, SAC Pendulum-v1 (-156.995 +- 88.714)"
+    ),
+    "InvertedPendulum": Reference(None, 1000.0, "measured: uniform-random policy", "maximum return (1000 steps x reward 1)"),
+}
+
+
+def family(env_id: str) -> str:
+    """``"Hopper-v5"`` -> ``"Hopper"``."""
+    return env_id.rsplit("-v", 1)[0]
+
+
+def reference_for(env_id: str) -> Reference | None:
+    return REFERENCES.get(family(env_id))
+
+
+def measure_random(env_id: str, episodes: int = 100, seed: int = 0) -> tuple[float, float]:
+    """Mean and standard deviation of the return of a uniform-random policy over ``episodes`` episodes."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    returns = []
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def normalise(scores: np.ndarray | float, random: float, expert: float) -> np.ndarray:
+    """Min-max normalisation: 0 at the random score, 1 at the expert score."""
+    return (np.asarray(scores, dtype=float) - random) / (expert - random)

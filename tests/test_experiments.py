@@ -1,0 +1,380 @@
+"""
+Experiments: the analysis on small synthetic logs (hand-checkable normalisation, AUC, IQM, CIs, probability of
+improvement, the cap-length ablation and the truncation-length curves), and the runner end to end at a tiny budget
+(two variants x Pendulum-v1 x one seed, 300 steps) including a resume that skips the finished runs and an
+interrupted run that restarts cleanly.
+
+Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots`` and ``zoo`` extras).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rliable")
+pytest.importorskip("matplotlib")
+pd = pytest.importorskip("pandas")
+
+from sb3_t4.experiments import analysis, presets, references  # noqa: E402
+from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan  # noqa: E402
+
+HOPPER = references.REFERENCES["Hopper"]
+WALKER = references.REFERENCES["Walker2d"]
+STEPS = np.array([1000, 2000, 3000, 4000])
+RAMP = np.array([0.25, 0.5, 0.75, 1.0])  # normalised curve = final * RAMP
+
+
+def returns_of(normalised: np.ndarray, reference: references.Reference) -> np.ndarray:
+    return reference.random + np.asarray(normalised) * (reference.expert - reference.random)
+
+
+def fake_run(
+    root: Path,
+    variant: str,
+    algo: str,
+    env: str,
+    seed: int,
+    returns: np.ndarray,
+    config: dict | None = None,
+    scalars: dict[str, list[tuple[int, float]]] | None = None,
+    preset: str = "synthetic",
+    label: str | None = None,
+) -> Path:
+    """A run folder as the runner leaves it: done.json, the zoo's evaluations.npz and config.yml, optional TensorBoard."""
+    folder = root / preset / variant / env / f"seed_{seed}"
+    zoo = folder / "zoo" / algo / f"{env}_1"
+    (zoo / env).mkdir(parents=True)
+    results = np.repeat(np.asarray(returns, dtype=float)[:, None], 2, axis=1)  # 2 identical episodes per evaluation
+    np.savez(zoo / "evaluations.npz", timesteps=STEPS, results=results, ep_lengths=np.full_like(results, 1000))
+    with open(zoo / env / "config.yml", "w") as file:
+        yaml.safe_dump(config or {}, file)
+    record = {
+        "preset": preset,
+        "variant": variant,
+        "label": label or variant,
+        "algo": algo,
+        "env": env,
+        "seed": seed,
+        "steps": int(STEPS[-1]),
+        "eval_freq": 1000,
+        "eval_episodes": 2,
+        "params": {},
+    }
+    (folder / DONE).write_text(json.dumps(record))
+    if scalars:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(folder / "tb" / env / "SACMultiStep_1"))
+        for tag, points in scalars.items():
+            for step, value in points:
+                writer.add_scalar(tag, value, step)
+        writer.close()
+    return folder
+
+
+# ---------------------------------------------------------------------------------- scores of one run
+
+
+def test_normalisation_uses_table_4():
+    assert references.reference_for("Hopper-v5") == HOPPER
+    assert (HOPPER.random, HOPPER.expert) == (-20.27, 3234.3)
+    assert references.reference_for("Humanoid-v5").expert == 9024.95  # Table 4's (Minari) Humanoid row
+    np.testing.assert_allclose(references.normalise([-20.27, 3234.3, (3234.3 - 20.27) / 2], -20.27, 3234.3), [0, 1, 0.5])
+    assert references.reference_for("Pendulum-v1").random is None  # measured
+    assert references.reference_for("CartPole-v1") is None
+
+
+def test_measured_random_reference_is_reproducible():
+    first = references.measure_random("Pendulum-v1", episodes=3, seed=0)
+    assert first == references.measure_random("Pendulum-v1", episodes=3, seed=0)
+    assert -2000 < first[0] < -500  # a uniform-random pendulum never swings up
+
+
+def test_auc_and_early_budgets_by_hand():
+    scores = np.array([0.0, 1 / 3, 2 / 3, 1.0])
+    assert analysis.auc(STEPS, scores) == pytest.approx(0.5)
+    assert analysis.auc(STEPS, 0.8 * RAMP) == pytest.approx(0.8 * 0.625)
+    assert analysis.early_score(STEPS, scores, 2500) == pytest.approx(1 / 3)  # the last evaluation at or before 2500
+    assert analysis.early_score(STEPS, scores, 500) == 0.0  # before the first: the first
+    assert analysis.early_budget(4000, STEPS, 0.25) == 1000 and analysis.early_budget(6000, STEPS, 0.5) == 3000
+
+
+# ---------------------------------------------------------------------------------- aggregates
+
+
+A_HOPPER, A_WALKER = [0.0, 0.1, 0.2, 1.0], [0.3, 0.4, 0.5, 2.0]  # finals of variant "a" (normalised)
+B_HOPPER, B_WALKER = 0.5, 0.7  # variant "b": the same final on every seed
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp("logs")
+    t4 = {"operator": "t4", "cap_length": 5}
+    for seed in range(4):
+        for env, reference, a, b in (("Hopper-v5", HOPPER, A_HOPPER, B_HOPPER), ("Walker2d-v5", WALKER, A_WALKER, B_WALKER)):
+            fake_run(root, "a", "sac", env, seed, returns_of(a[seed] * RAMP, reference))
+            scalars = {
+                "train/trace_length": [(500, 4.0), (900, 2.0), (1500, 3.0 + seed), (2500, 2.0), (3500, 1.0)],
+                "train/trace_coef": [(500, 0.5), (1500, 0.4), (2500, 0.3), (3500, 0.2)],
+                "train/disagreement": [(500, 0.9), (3500, 0.5)],
+            }
+            fake_run(root, "b", "sac_t4", env, seed, returns_of(b * RAMP, reference), config=t4, scalars=scalars)
+    # the cap ablation, on Hopper only: t4 and pql at K = 3 and 10 (final = K / 10 for t4, K / 20 for pql)
+    for operator, divisor in (("t4", 10), ("pql", 20)):
+        for cap in (3, 10):
+            for seed in range(2):
+                fake_run(
+                    root,
+                    f"sac_{operator}_cap{cap}",
+                    f"sac_{operator}",
+                    "Hopper-v5",
+                    seed,
+                    returns_of(cap / divisor * RAMP, HOPPER),
+                    config={"operator": operator, "cap_length": cap},
+                    preset="ablation",
+                )
+    out = tmp_path_factory.mktemp("report")
+    result = analysis.analyze(root, out, preset=None, reps=300, command="pytest synthetic")
+    return root, out, result
+
+
+def test_iqm_median_mean_and_optimality_gap_by_hand():
+    a = np.array([A_HOPPER, A_WALKER]).T  # [4 runs, 2 tasks]
+    b = np.array([[B_HOPPER, B_WALKER]] * 4)
+    stats = analysis.aggregate_scores({"a": a, "b": b}, reps=500)
+    # a: sorted 0, .1, .2, .3, .4, .5, 1, 2 -> IQM = mean(.2, .3, .4, .5); mean 4.5 / 8; gap = mean(max(1 - x, 0));
+    # rliable's median is the median of the per-task means (1.3 / 4 and 3.2 / 4)
+    assert stats["a"]["IQM"][0] == pytest.approx(0.35)
+    assert stats["a"]["Median"][0] == pytest.approx((0.325 + 0.8) / 2)
+    assert stats["a"]["Mean"][0] == pytest.approx(0.5625)
+    assert stats["a"]["Optimality gap"][0] == pytest.approx(4.5 / 8)
+    for name, (point, low, high) in stats["a"].items():
+        assert low <= point <= high, name
+        assert 0.0 <= low and high <= 2.0 and high > low, name  # within the data's range, not degenerate
+    # b: every run of a task identical -> every bootstrap replicate is the data -> a point CI
+    assert stats["b"]["IQM"] == pytest.approx((0.6, 0.6, 0.6))
+    assert stats["b"]["Optimality gap"] == pytest.approx((0.4, 0.4, 0.4))
+
+
+def test_stratified_bootstrap_resamples_within_tasks():
+    # task 0 holds 0s and task 1 holds 1s: a resample never mixes them, so the mean of task 1's column is always 1
+    scores = np.array([[0.0, 1.0], [0.0, 1.0], [0.0, 1.0]])
+    point, low, high = analysis.stratified_bootstrap_ci(lambda x: x[:, 1].mean(), scores, reps=200)
+    assert point == low == high == 1.0
+    # one run per task: the CI is the point
+    assert analysis.stratified_bootstrap_ci(np.mean, np.array([[0.2, 0.9]]), reps=50) == pytest.approx((0.55, 0.55, 0.55))
+
+
+def test_probability_of_improvement_by_hand():
+    a = np.array([A_HOPPER, A_WALKER]).T
+    b = np.array([[B_HOPPER, B_WALKER]] * 4)
+    found = analysis.probability_of_improvement({"b > a": (b, a), "b > b": (b, b)}, reps=300)
+    point, low, high = found["b > a"]
+    assert point == pytest.approx(0.75)  # b beats 3 of a's 4 runs on each task
+    assert 0.0 <= low <= point <= high <= 1.0
+    assert found["b > b"] == pytest.approx((0.5, 0.5, 0.5))  # ties count 1/2
+
+
+def test_report_on_synthetic_logs(synthetic):
+    _, out, result = synthetic
+    assert result["runs"] == 16 + 8
+    assert result["aggregates"]["final"]["a"]["IQM"][0] == pytest.approx(0.35)
+    assert result["aggregates"]["auc"]["b"]["IQM"][0] == pytest.approx(0.6 * 0.625)
+    assert result["aggregates"]["early_25"]["b"]["Mean"][0] == pytest.approx(0.6 * 0.25)
+    assert result["poi"]["final: b > a"][0] == pytest.approx(0.75)
+    for name in (
+        "report.md",
+        "learning_curves.png",
+        "aggregates.png",
+        "iqm_curve.png",
+        "probability_of_improvement.png",
+        "trace_length.png",
+        "cap_ablation.png",
+        "cap_ablation_curves.png",
+    ):
+        assert (out / name).is_file(), name
+    for csv in out.glob("*.csv"):
+        assert csv.read_text().startswith("# command: pytest synthetic\n# versions: "), csv.name
+    scores = pd.read_csv(out / "scores.csv", comment="#")
+    row = scores[(scores.variant == "a") & (scores.env == "Walker2d-v5") & (scores.seed == 3)].iloc[0]
+    assert row["final"] == pytest.approx(2.0) and row["auc"] == pytest.approx(2.0 * 0.625)
+    assert row["final_return"] == pytest.approx(returns_of(2.0, WALKER))
+    curves = pd.read_csv(out / "learning_curves.csv", comment="#")
+    last = curves[(curves.variant == "b") & (curves.env == "Hopper-v5") & (curves.timestep == 4000)].iloc[0]
+    assert last["mean"] == last["ci_low"] == last["ci_high"] == pytest.approx(returns_of(0.5, HOPPER))
+    report = (out / "report.md").read_text()
+    assert "-v2" in report and "Minari" in report and "command: pytest synthetic" in report
+
+
+def test_truncation_length_curve_on_synthetic_logs(synthetic):
+    _, out, _ = synthetic
+    trace = pd.read_csv(out / "trace_length.csv", comment="#")
+    length = trace[(trace.variant == "b") & (trace.env == "Hopper-v5") & (trace.tag == "train/trace_length")]
+    # bins of eval_freq = 1000 steps: (0, 1000] holds 4 and 2 -> 3; (1000, 2000] holds 3 + seed -> mean over seeds 4.5
+    assert list(length.step_bin_end) == [1000, 2000, 3000, 4000][: len(length)]
+    assert length["mean"].iloc[0] == pytest.approx(3.0) and length["mean"].iloc[1] == pytest.approx(4.5)
+    assert length["ci_low"].iloc[1] < 4.5 < length["ci_high"].iloc[1]
+    assert length["mean"].iloc[-1] == pytest.approx(1.0)
+    p = trace[(trace.variant == "b") & (trace.tag == "train/disagreement") & (trace.env == "Hopper-v5")]
+    assert p["mean"].iloc[0] == pytest.approx(0.9) and p["mean"].iloc[-1] == pytest.approx(0.5)
+
+
+def test_cap_ablation_on_synthetic_logs(synthetic):
+    _, out, result = synthetic
+    rows = {(row["operator"], row["cap_length"]): row for row in result["ablation"]}
+    assert set(rows) == {("t4", 3), ("t4", 5), ("t4", 10), ("pql", 3), ("pql", 10)}  # b (t4, K=5) joins the t4 line
+    assert rows[("t4", 10)]["final"] == pytest.approx(1.0) and rows[("pql", 3)]["final"] == pytest.approx(0.15)
+    assert rows[("t4", 3)]["auc"] == pytest.approx(0.3 * 0.625) and rows[("t4", 3)]["n_seeds"] == 2
+    assert rows[("t4", 5)]["n_seeds"] == 4
+    table = pd.read_csv(out / "cap_ablation.csv", comment="#")
+    assert len(table) == 5 and set(table.env) == {"Hopper-v5"}
+
+
+def test_analysis_accepts_a_subset(tmp_path):
+    """Unequal seeds per env: a variant's aggregate uses the seeds it finished on every env."""
+    for seed in range(3):
+        fake_run(tmp_path, "a", "sac", "Hopper-v5", seed, returns_of([0.1, 0.2, 0.3, 0.4], HOPPER))
+    fake_run(tmp_path, "a", "sac", "Walker2d-v5", 1, returns_of([0.1, 0.2, 0.3, 0.9], WALKER))
+    (tmp_path / "synthetic" / "a" / "Walker2d-v5" / "seed_7").mkdir(parents=True)  # unfinished: no done.json
+    result = analysis.analyze(tmp_path, tmp_path / "out", reps=100, command="subset")
+    assert result["runs"] == 4
+    assert result["aggregates"]["final"]["a"]["Mean"][0] == pytest.approx((0.4 + 0.9) / 2)  # seed 1 only
+    empty = analysis.analyze(tmp_path / "nothing", tmp_path / "empty", command="none")
+    assert empty["runs"] == 0 and "No finished runs" in (tmp_path / "empty" / "report.md").read_text()
+
+
+# ---------------------------------------------------------------------------------- presets
+
+
+def test_presets():
+    quick = presets.get_preset("quick")
+    assert quick.n_runs == 42 and len(plan(quick)) == 42
+    names = {variant.name for variant in quick.variants}
+    assert {"sac", "sac_n5", "sac_nstep", "sac_pql", "sac_retrace", "sac_t4", "sac_t4_coupling"} == names
+    keys = {spec.folder("logs") for spec in plan(quick)}
+    assert len(keys) == 42  # every (variant, env, seed) has its own folder
+    assert plan(quick)[0].seed == 0 and plan(quick)[-1].seed == 2  # seed-major
+    ablation = presets.get_preset("ablation")
+    caps = {(v.algo, dict(v.params)["cap_length"]) for v in ablation.variants}
+    assert caps == {(f"sac_{op}", str(cap)) for op in ("t4", "pql", "nstep") for cap in (3, 5, 10, 20)}
+    paper = presets.get_preset("paper")
+    assert {b.env for b in paper.envs} == set(presets.MUJOCO) and all(b.steps == 1_000_000 for b in paper.envs)
+    assert len(paper.seeds) == 10 and {v.backbone for v in paper.variants} == {"sac", "td3"}
+    paper_plan = plan(paper)
+    assert all(spec.env == "Hopper-v5" for spec in paper_plan if "_cap" in spec.variant.name)
+    assert len(paper_plan) == 14 * 5 * 10 + 9 * 10
+    cost = presets.estimate_cost(paper)
+    assert cost["runs"] == len(paper_plan) and 1_000 < cost["core_hours"] < 10_000
+
+
+def test_commands_and_baseline_yaml():
+    quick = presets.get_preset("quick")
+    specs = {(spec.variant.name, spec.env): spec for spec in plan(quick) if spec.seed == 1}
+    coupling = specs[("sac_t4_coupling", "InvertedPendulum-v5")].command(Path("."))
+    assert coupling[coupling.index("--algo") + 1] == "sac_t4" and "disagreement:'coupling'" in coupling
+    assert coupling[coupling.index("--seed") + 1] == "1" and coupling[coupling.index("-n") + 1] == "6000"
+    sb3 = specs[("sac_n5", "Pendulum-v1")].command(Path("."))
+    assert "-conf" in sb3 and "n_steps:5" in sb3 and sb3[sb3.index("--algo") + 1] == "sac"
+    config = baseline_config("sac", "InvertedPendulum-v5")["InvertedPendulum-v5"]
+    assert config["learning_starts"] == 1000 and config["batch_size"] == 100
+    assert not {"operator", "cap_length", "lambda_", "disagreement"} & set(config)
+    assert baseline_config("sac", "Pendulum-v1") == {
+        "Pendulum-v1": {"n_timesteps": 20000, "policy": "MlpPolicy", "learning_rate": 1e-3}
+    }  # the zoo's sac.yml entry
+
+
+# ---------------------------------------------------------------------------------- the runner end to end
+
+
+def benchmark(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def test_runner_end_to_end_with_resume(tmp_path):
+    pytest.importorskip("rl_zoo3")
+    pytest.importorskip("tensorboard")
+    tiny = [
+        "--preset",
+        "quick",
+        "--variants",
+        "sac",
+        "sac_t4",
+        "--envs",
+        "Pendulum-v1",
+        "--seeds",
+        "0",
+        "--steps",
+        "300",
+        "--eval-freq",
+        "100",
+        "--eval-episodes",
+        "1",
+        "--log-dir",
+        "logs",
+        "--n-jobs",
+        "2",
+        "--progress-interval",
+        "1",
+        "--params",
+        "policy_kwargs:dict(net_arch=[16])",
+        "learning_starts:100",
+    ]
+    interrupted = tmp_path / "logs" / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
+    (interrupted / "zoo").mkdir(parents=True)
+    (interrupted / "zoo" / "half-written").write_text("left by a killed run")
+
+    first = benchmark("run", *tiny, cwd=tmp_path)
+    assert "2 to run" in first.stdout and "runs 2/2 done" in first.stdout and "left ~" in first.stdout
+    assert not (interrupted / "zoo" / "half-written").exists()  # restarted from scratch
+    for variant, algo in (("sac", "sac"), ("sac_t4", "sac_t4")):
+        folder = tmp_path / "logs" / "quick" / variant / "Pendulum-v1" / "seed_0"
+        record = json.loads((folder / DONE).read_text())
+        assert record["algo"] == algo and record["steps"] == 300 and "torch" in record["versions"]
+        run = folder / "zoo" / algo / "Pendulum-v1_1"
+        evaluations = np.load(run / "evaluations.npz")
+        assert list(evaluations["timesteps"]) == [100, 200, 300]
+        assert (run / "0.monitor.csv").is_file()
+        assert list((folder / "tb").rglob("events.out.tfevents.*"))
+    t4_run = tmp_path / "logs" / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
+    config = yaml.load(
+        (t4_run / "zoo" / "sac_t4" / "Pendulum-v1_1" / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader
+    )
+    assert config["disagreement"] == "paper" and config["learning_starts"] == 100
+    done_before = (t4_run / DONE).stat().st_mtime
+
+    second = benchmark("run", *tiny, cwd=tmp_path)
+    assert "2 finished before (skipped), 0 to run" in second.stdout
+    assert (t4_run / DONE).stat().st_mtime == done_before
+
+    runs = analysis.load_runs(tmp_path / "logs", preset="quick")
+    assert {run.variant for run in runs} == {"sac", "sac_t4"}
+    t4 = next(run for run in runs if run.variant == "sac_t4")
+    assert t4.operator == "t4" and t4.cap_length == 5 and "train/trace_length" in t4.scalars
+    assert next(run for run in runs if run.variant == "sac").operator == "one_step"
+
+
+def test_spec_mismatch_is_refused(tmp_path):
+    quick = presets.get_preset("quick").select(variants=["sac"], envs=["Pendulum-v1"], seeds=[0])
+    (spec,) = plan(quick)
+    folder = spec.folder(tmp_path)
+    folder.mkdir(parents=True)
+    record = dict(spec.record(), steps=123)
+    (folder / DONE).write_text(json.dumps(record))
+    from sb3_t4.experiments.runner import is_done
+
+    with pytest.raises(RuntimeError, match="another spec"):
+        is_done(folder, spec)
+    (folder / DONE).write_text(json.dumps(spec.record()))
+    assert is_done(folder, RunSpec(spec.preset, spec.variant, spec.budget, spec.seed))
