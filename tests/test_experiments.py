@@ -16,15 +16,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import yaml
 
-pytest.importorskip("rliable")
-pytest.importorskip("matplotlib")
-pd = pytest.importorskip("pandas")
-
-from sb3_t4.experiments import analysis, presets, references  # noqa: E402
-from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan  # noqa: E402
+from sb3_t4.experiments import analysis, presets, references
+from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan
 
 HOPPER = references.REFERENCES["Hopper"]
 WALKER = references.REFERENCES["Walker2d"]
@@ -303,8 +300,6 @@ def benchmark(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 
 def test_runner_end_to_end_with_resume(tmp_path):
-    pytest.importorskip("rl_zoo3")
-    pytest.importorskip("tensorboard")
     tiny = [
         "--preset",
         "quick",

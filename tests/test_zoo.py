@@ -19,15 +19,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import optuna
 import pytest
+import rl_zoo3  # noqa: F401
 import yaml
 
 import sb3_t4
 import sb3_t4_zoo_hook
 from sb3_t4.zoo import ZOO_ALGOS, DQNPengQLambda, QRDQNNStep, SACNStep, TD3Retrace, hyperparams_dir, hyperparams_path, register
-
-pytest.importorskip("rl_zoo3")
-optuna = pytest.importorskip("optuna")
 
 REPO = Path(__file__).resolve().parent.parent
 TIMEOUT = 240
@@ -383,8 +382,6 @@ def test_atari_pong_train_then_enjoy(tmp_path):
 
 
 def test_literal_walker2d_train_with_the_usual_flags_then_enjoy(tmp_path):
-    pytest.importorskip("mujoco")
-    pytest.importorskip("tensorboard")
     command = "-m rl_zoo3.train --algo sac_t4 --env Walker2d-v5 -n 300 --seed 0 -f logs --eval-freq 200 --eval-episodes 2"
     trained = python(
         *command.split(), *"-tb tb --vec-env subproc --progress -params".split(), LEARNING_STARTS, TINY_NET, cwd=tmp_path
