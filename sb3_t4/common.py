@@ -98,6 +98,35 @@ class MultiStepMixin:
     trace_operator: TraceOperator
     replay_buffer: SequenceReplayBuffer | None
 
+    def _init_multistep(
+        self,
+        operator: str | TraceOperator,
+        cap_length: int,
+        lambda_: float,
+        disagreement: str,
+        gamma: float,
+        buffer_size: int,
+        n_steps: int,
+        replay_buffer_class: type[ReplayBuffer] | None,
+        replay_buffer_kwargs: dict[str, Any] | None,
+    ) -> tuple[type[ReplayBuffer], dict[str, Any]]:
+        """Validate and keep the multi-step arguments (before the backbone's ``__init__``).
+
+        :return: the replay buffer class and kwargs to hand to the backbone
+        """
+        buffer_class, buffer_kwargs = check_multistep_arguments(
+            operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
+        )
+        self.operator = operator
+        self.cap_length = int(cap_length)
+        self.lambda_ = float(lambda_)
+        self.disagreement = disagreement
+        return buffer_class, buffer_kwargs
+
+    def _setup_model(self) -> None:
+        super()._setup_model()  # type: ignore[misc]
+        self._build_operator()
+
     def _build_operator(self) -> None:
         cls = operator_class(self.operator)
         options: dict[str, Any] = {}

@@ -14,7 +14,6 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.common import check_multistep_arguments
 from sb3_t4.discrete import DiscreteMultiStepMixin
 from sb3_t4.operators import TraceOperator
 
@@ -90,13 +89,9 @@ class QRDQNMultiStep(DiscreteMultiStepMixin, QRDQN):
         disagreement: str = "paper",
         _init_setup_model: bool = True,
     ) -> None:
-        replay_buffer_class, replay_buffer_kwargs = check_multistep_arguments(
+        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
             operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
         )
-        self.operator = operator
-        self.cap_length = int(cap_length)
-        self.lambda_ = float(lambda_)
-        self.disagreement = disagreement
         super().__init__(
             policy,
             env,
@@ -127,10 +122,6 @@ class QRDQNMultiStep(DiscreteMultiStepMixin, QRDQN):
         )
         if _init_setup_model:
             self._setup_model()
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        self._build_operator()
 
     def _target_values(self, observations: th.Tensor) -> th.Tensor:
         return self.quantile_net_target(observations)

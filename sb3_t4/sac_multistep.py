@@ -16,7 +16,7 @@ from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolic
 from torch.nn import functional as F
 
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.common import MultiStepMixin, check_multistep_arguments, operator_class, successor_to_step
+from sb3_t4.common import MultiStepMixin, operator_class, successor_to_step
 from sb3_t4.operators import TraceOperator, TraceResult, effective_lengths
 
 SelfSACMultiStep = TypeVar("SelfSACMultiStep", bound="SACMultiStep")
@@ -95,7 +95,7 @@ class SACMultiStep(MultiStepMixin, SAC):
         disagreement: str = "paper",
         _init_setup_model: bool = True,
     ):
-        replay_buffer_class, replay_buffer_kwargs = check_multistep_arguments(
+        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
             operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
         )
         if operator_class(operator).reads & {"log_mu", "log_pi"}:
@@ -109,10 +109,6 @@ class SACMultiStep(MultiStepMixin, SAC):
                     f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for SAC "
                     "with extra action noise (a squashed Gaussian convolved with the noise); use action_noise=None"
                 )
-        self.operator = operator
-        self.cap_length = int(cap_length)
-        self.lambda_ = float(lambda_)
-        self.disagreement = disagreement
         super().__init__(
             policy,
             env,
@@ -145,10 +141,6 @@ class SACMultiStep(MultiStepMixin, SAC):
         )
         if _init_setup_model:
             self._setup_model()
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        self._build_operator()
 
     # ------------------------------------------------------------------ collection
 

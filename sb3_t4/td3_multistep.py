@@ -20,7 +20,6 @@ from sb3_t4.buffers import SequenceSamples
 from sb3_t4.common import (
     MultiStepMixin,
     check_behaviour_noise,
-    check_multistep_arguments,
     operator_class,
     successor_to_step,
 )
@@ -104,7 +103,7 @@ class TD3MultiStep(MultiStepMixin, TD3):
         disagreement: str = "paper",
         _init_setup_model: bool = True,
     ):
-        replay_buffer_class, replay_buffer_kwargs = check_multistep_arguments(
+        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
             operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
         )
         check_behaviour_noise(operator, action_noise)
@@ -113,10 +112,6 @@ class TD3MultiStep(MultiStepMixin, TD3):
                 f"operator {operator_class(operator).name!r} reads log pi, the density of the target actor with "
                 f"Gaussian smoothing of width target_policy_noise; it must be > 0, got {target_policy_noise}"
             )
-        self.operator = operator
-        self.cap_length = int(cap_length)
-        self.lambda_ = float(lambda_)
-        self.disagreement = disagreement
         super().__init__(
             policy,
             env,
@@ -146,10 +141,6 @@ class TD3MultiStep(MultiStepMixin, TD3):
         )
         if _init_setup_model:
             self._setup_model()
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        self._build_operator()
 
     # ------------------------------------------------------------------ collection
 
