@@ -33,52 +33,6 @@ def operator_class(operator: str | TraceOperator) -> type[TraceOperator]:
     raise ValueError(f"Unknown operator {operator!r}: expected one of {sorted(OPERATORS)} or a TraceOperator instance")
 
 
-def check_multistep_arguments(
-    operator: str | TraceOperator,
-    cap_length: int,
-    lambda_: float,
-    disagreement: str,
-    gamma: float,
-    buffer_size: int,
-    n_steps: int,
-    replay_buffer_class: type[ReplayBuffer] | None,
-    replay_buffer_kwargs: dict[str, Any] | None,
-) -> tuple[type[ReplayBuffer], dict[str, Any]]:
-    """
-    Validate the multi-step arguments shared by every backbone.
-
-    :return: the replay buffer class and kwargs to hand to SB3 (``segment_length`` set to ``cap_length``)
-    """
-    operator_class(operator)
-    if not isinstance(cap_length, (int, np.integer)) or isinstance(cap_length, bool) or cap_length < 1:
-        raise ValueError(f"cap_length must be an integer >= 1, got {cap_length!r}")
-    if cap_length >= buffer_size:
-        raise ValueError(f"cap_length ({cap_length}) must be smaller than buffer_size ({buffer_size})")
-    if not 0.0 <= float(lambda_) <= 1.0:
-        raise ValueError(f"lambda_ must be in [0, 1], got {lambda_}")
-    if disagreement not in DISAGREEMENTS:
-        raise ValueError(f"Unknown disagreement {disagreement!r}: expected one of {DISAGREEMENTS}")
-    if isinstance(operator, TraceOperator):
-        make_operator(operator, gamma)  # gamma check
-    if n_steps != 1:
-        raise ValueError(
-            f"n_steps={n_steps}: SB3's own n-step returns cannot be combined with a trace operator; "
-            f"use operator='nstep' with cap_length={n_steps} instead"
-        )
-    if replay_buffer_class is None:
-        replay_buffer_class = SequenceReplayBuffer
-    elif not (isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, SequenceReplayBuffer)):
-        raise ValueError(f"replay_buffer_class must be SequenceReplayBuffer or a subclass, got {replay_buffer_class!r}")
-    kwargs = dict(replay_buffer_kwargs or {})
-    if kwargs.get("segment_length", cap_length) != cap_length:
-        raise ValueError(
-            f"replay_buffer_kwargs['segment_length'] ({kwargs['segment_length']}) differs from cap_length ({cap_length}); "
-            "the algorithm owns the segment length: set cap_length only"
-        )
-    kwargs["segment_length"] = cap_length
-    return replay_buffer_class, kwargs
-
-
 class MultiStepMixin:
     """
     Shared by :class:`~sb3_t4.SACMultiStep` and :class:`~sb3_t4.TD3MultiStep`.
@@ -110,18 +64,44 @@ class MultiStepMixin:
         replay_buffer_class: type[ReplayBuffer] | None,
         replay_buffer_kwargs: dict[str, Any] | None,
     ) -> tuple[type[ReplayBuffer], dict[str, Any]]:
-        """Validate and keep the multi-step arguments (before the backbone's ``__init__``).
-
-        :return: the replay buffer class and kwargs to hand to the backbone
         """
-        buffer_class, buffer_kwargs = check_multistep_arguments(
-            operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
-        )
+        Validate and keep the multi-step arguments shared by every backbone (called before the
+        backbone's ``__init__``).
+
+        :return: the replay buffer class and kwargs to hand to SB3 (``segment_length`` set to ``cap_length``)
+        """
+        operator_class(operator)
+        if not isinstance(cap_length, (int, np.integer)) or isinstance(cap_length, bool) or cap_length < 1:
+            raise ValueError(f"cap_length must be an integer >= 1, got {cap_length!r}")
+        if cap_length >= buffer_size:
+            raise ValueError(f"cap_length ({cap_length}) must be smaller than buffer_size ({buffer_size})")
+        if not 0.0 <= float(lambda_) <= 1.0:
+            raise ValueError(f"lambda_ must be in [0, 1], got {lambda_}")
+        if disagreement not in DISAGREEMENTS:
+            raise ValueError(f"Unknown disagreement {disagreement!r}: expected one of {DISAGREEMENTS}")
+        if isinstance(operator, TraceOperator):
+            make_operator(operator, gamma)  # gamma check
+        if n_steps != 1:
+            raise ValueError(
+                f"n_steps={n_steps}: SB3's own n-step returns cannot be combined with a trace operator; "
+                f"use operator='nstep' with cap_length={n_steps} instead"
+            )
+        if replay_buffer_class is None:
+            replay_buffer_class = SequenceReplayBuffer
+        elif not (isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, SequenceReplayBuffer)):
+            raise ValueError(f"replay_buffer_class must be SequenceReplayBuffer or a subclass, got {replay_buffer_class!r}")
+        kwargs = dict(replay_buffer_kwargs or {})
+        if kwargs.get("segment_length", cap_length) != cap_length:
+            raise ValueError(
+                f"replay_buffer_kwargs['segment_length'] ({kwargs['segment_length']}) differs from cap_length ({cap_length}); "
+                "the algorithm owns the segment length: set cap_length only"
+            )
+        kwargs["segment_length"] = cap_length
         self.operator = operator
         self.cap_length = int(cap_length)
         self.lambda_ = float(lambda_)
         self.disagreement = disagreement
-        return buffer_class, buffer_kwargs
+        return replay_buffer_class, kwargs
 
     def _setup_model(self) -> None:
         super()._setup_model()  # type: ignore[misc]
