@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import same_start
 from gymnasium import spaces
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -111,17 +112,6 @@ def test_n_envs_train_freq_and_gradient_steps(algo):
 # ---------------------------------------------------------------------------------- equivalence with SB3
 
 
-def _same_start(ours, theirs):
-    """Give an SB3 model our buffer content and our weights."""
-    src, dst = ours.replay_buffer, theirs.replay_buffer
-    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
-        getattr(dst, name)[:] = getattr(src, name)
-    dst.pos, dst.full = src.pos, src.full
-    theirs.policy.load_state_dict(ours.policy.state_dict())
-    silent(ours)
-    silent(theirs)
-
-
 def _filled(algo, **kwargs):
     # learning_starts beyond the horizon: the buffer is filled without any update
     model = tiny(algo, learning_starts=10_000, buffer_size=1_000, **kwargs)
@@ -153,7 +143,7 @@ def test_training_step_equals_sb3(ours_algo, theirs_algo, operator, n_steps):
         n_steps=n_steps,
         **extra,
     )
-    _same_start(ours, theirs)
+    same_start(ours, theirs)
     for model in (ours, theirs):
         np.random.seed(123)
         th.manual_seed(123)
@@ -166,7 +156,7 @@ def test_sac_nstep_target_equals_nstep_replay_buffer():
     """The n-step target on one batch equals the one SB3's NStepReplayBuffer yields for the same samples."""
     ours = _filled(SACMultiStep, operator="nstep", cap_length=5)
     theirs = SAC("MlpPolicy", "Pendulum-v1", buffer_size=1_000, batch_size=32, policy_kwargs=dict(TINY), seed=0, n_steps=5)
-    _same_start(ours, theirs)
+    same_start(ours, theirs)
     np.random.seed(7)
     data = ours.replay_buffer.sample(256)
     np.random.seed(7)

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 import torch as th
+from conftest import same_start
 from sb3_contrib import QRDQN
 from stable_baselines3 import DQN
-from stable_baselines3.common.logger import Logger
 
 from sb3_t4 import DQNMultiStep, QRDQNMultiStep
 from sb3_t4.operators import T4, later_valid
@@ -104,16 +104,6 @@ def test_qrdqn_quantiles_share_the_truncation_point():
     assert isinstance(op, T4) and (result.lengths > 1).any() and (result.lengths < data.mask.sum(dim=1)).any()
 
 
-def _same_start(ours, theirs):
-    src, dst = ours.replay_buffer, theirs.replay_buffer
-    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
-        getattr(dst, name)[:] = getattr(src, name)
-    dst.pos, dst.full = src.pos, src.full
-    theirs.policy.load_state_dict(ours.policy.state_dict())
-    for model in (ours, theirs):
-        model.set_logger(Logger(folder=None, output_formats=[]))
-
-
 @pytest.mark.parametrize(
     ("ours_algo", "theirs_algo"),
     [(DQNMultiStep, DQN), (QRDQNMultiStep, QRDQN)],
@@ -125,7 +115,7 @@ def test_training_step_equals_sb3(ours_algo, theirs_algo, operator, n_steps):
     ours = ours_algo("MlpPolicy", "CartPole-v1", operator=operator, cap_length=n_steps, **kwargs)
     ours.learn(400)  # several episodes, no update
     theirs = theirs_algo("MlpPolicy", "CartPole-v1", n_steps=n_steps, **kwargs)
-    _same_start(ours, theirs)
+    same_start(ours, theirs)
     for model in (ours, theirs):
         np.random.seed(5)
         th.manual_seed(5)
