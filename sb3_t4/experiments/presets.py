@@ -169,6 +169,28 @@ MUJOCO = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
 
 _SAC_NAMES = tuple(variant.name for variant in _operators("sac"))
 
+#: ``policy_kwargs`` of the Hopper presets: the packaged MuJoCo network with torch's fused Adam for every variant,
+#: baselines included, so that wall-clock curves compare critic targets, not optimizer implementations (the update is
+#: the same Adam; ``fused`` only changes how it is computed).
+HOPPER_POLICY_KWARGS = "dict(net_arch=[256,256],optimizer_kwargs=dict(fused=True))"
+
+HOPPER_BUDGET = EnvBudget(
+    "Hopper-v5", steps=40_000, eval_freq=2_000, eval_episodes=5, params=_params(policy_kwargs=HOPPER_POLICY_KWARGS)
+)
+
+
+def _hopper_ablation(caps: Sequence[int] = (3, 10, 20)) -> tuple[Variant, ...]:
+    """Figure 1a on Hopper: cap K for SAC-T4 (paper proxy), SAC-PQL and SB3's SAC ``n_steps=K``; K=5 is in ``hopper``."""
+    variants = []
+    for cap in caps:
+        variants.append(
+            Variant(f"sac_t4_cap{cap}", "sac_t4", _params(cap_length=str(cap), disagreement="'paper'"), label=f"SAC-T4 K={cap}")
+        )
+        variants.append(Variant(f"sac_pql_cap{cap}", "sac_pql", _params(cap_length=str(cap)), label=f"SAC-PQL K={cap}"))
+        variants.append(Variant(f"sac_n{cap}", "sac", _params(n_steps=str(cap)), label=f"SAC SB3 n_steps={cap}"))
+    return tuple(variants)
+
+
 PRESETS: dict[str, Preset] = {
     "quick": Preset(
         name="quick",
@@ -201,6 +223,31 @@ PRESETS: dict[str, Preset] = {
         seeds=(0, 1, 2),
         t4=("sac_t4_cap5",),
         baselines=("sac_pql_cap5", "sac_nstep_cap5"),
+    ),
+    "hopper": Preset(
+        name="hopper",
+        description=(
+            "The paper's Figure 4 comparison sized for a 2-core CPU: Hopper-v5 with the packaged MuJoCo hyperparameters "
+            "(Tables 2-3: batch 100, lr 1e-3, learning_starts 10000, K=5, lambda 0.7), 40k env steps, 5 seeds, evaluation "
+            "every 2k steps (5 episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-Retrace, SAC-T4 with each proxy; "
+            "every variant with torch's fused Adam."
+        ),
+        variants=tuple(v for v in _operators("sac") if v.name != "sac_nstep"),
+        envs=(HOPPER_BUDGET,),
+        seeds=(0, 1, 2, 3, 4),
+        t4=("sac_t4", "sac_t4_coupling"),
+        baselines=("sac", "sac_n5", "sac_pql", "sac_retrace"),
+    ),
+    "hopper-ablation": Preset(
+        name="hopper-ablation",
+        description=(
+            "Cap-length ablation on Hopper-v5 (Figure 1a): K in {3, 10, 20} for SAC-T4 (paper proxy), SAC-PQL and SB3's "
+            "SAC n_steps=K, the hopper preset's budget and hyperparameters, 3 seeds; K=5 comes from the hopper runs "
+            "(analyse both presets together)."
+        ),
+        variants=_hopper_ablation(),
+        envs=(HOPPER_BUDGET,),
+        seeds=(0, 1, 2),
     ),
     "paper": Preset(
         name="paper",
