@@ -2,11 +2,9 @@
 
 from typing import Any
 
+from sb3_t4.algorithms import DQNMultiStep, SACMultiStep, TD3MultiStep
 from sb3_t4.buffers import SequenceReplayBuffer, SequenceSamples
-from sb3_t4.dqn_multistep import DQNMultiStep
 from sb3_t4.operators import OPERATORS, TraceOperator, make_operator, register_operator
-from sb3_t4.sac_multistep import SACMultiStep
-from sb3_t4.td3_multistep import TD3MultiStep
 from sb3_t4.version import __version__
 
 __all__ = [
@@ -27,9 +25,7 @@ __all__ = [
 def __getattr__(name: str) -> Any:
     # QR-DQN lives in sb3-contrib, an optional dependency: import it on first use only
     if name == "QRDQNMultiStep":
-        try:
-            from sb3_t4.qrdqn_multistep import QRDQNMultiStep
-        except ImportError as error:  # pragma: no cover - depends on the environment
-            raise ImportError("QRDQNMultiStep needs sb3-contrib: pip install 'sb3_t4[contrib]'") from error
-        return QRDQNMultiStep
+        from sb3_t4 import algorithms
+
+        return algorithms.QRDQNMultiStep
     raise AttributeError(f"module 'sb3_t4' has no attribute {name!r}")

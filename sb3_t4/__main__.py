@@ -12,8 +12,8 @@ import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
+from sb3_t4.algorithms.sac import SACMultiStep
 from sb3_t4.operators import DISAGREEMENTS, OPERATORS
-from sb3_t4.sac_multistep import SACMultiStep
 
 
 def main(argv: list[str] | None = None) -> float:

@@ -13,7 +13,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 class SequenceSamples(NamedTuple):
     """
-    A batch of segments (operators.md section 1). ``B`` segments of at most ``K`` transitions.
+    A batch of segments (docs/operators.md section 1). ``B`` segments of at most ``K`` transitions.
 
     Entries where ``mask == 0`` hold stale data and must never change a result.
     """

@@ -2,7 +2,7 @@
 Multi-step trace operators: one-step, uncorrected n-step, Peng's Q(lambda), Retrace and T4.
 
 Every operator maps a batch of segments (tensors of shape ``[B, K]``, as laid
-out in the operators contract, ``operators.md``) to one target per segment. The
+out in the operators contract, ``docs/operators.md``) to one target per segment. The
 recursion, written backwards from the last valid transition ``L - 1``, is
 
     G_i = r_i + gamma * (1 - term_i) * X_i,   target = G_0
@@ -24,7 +24,7 @@ from __future__ import annotations
 import inspect
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import ClassVar, NamedTuple, TypeVar
 
 import torch as th
@@ -40,6 +40,8 @@ __all__ = [
     "TraceOperator",
     "TraceResult",
     "Traces",
+    "check_disagreement",
+    "check_lambda",
     "disagreement_probability",
     "discount_horizon",
     "effective_lengths",
@@ -47,6 +49,9 @@ __all__ = [
     "make_operator",
     "nstep_return",
     "one_step_return",
+    "operator_class",
+    "operator_options",
+    "operator_order",
     "peng_return",
     "register_operator",
     "retrace_traces",
@@ -57,8 +62,23 @@ __all__ = [
 
 #: Every input name an operator may read.
 INPUTS = frozenset({"rewards", "terminations", "mask", "next_values", "q_taken", "log_pi", "log_mu"})
-#: Disagreement proxies accepted by T4 (operators.md section 4).
+#: Disagreement proxies accepted by T4 (docs/operators.md section 4).
 DISAGREEMENTS = ("paper", "coupling")
+
+
+def check_lambda(lambda_: float) -> float:
+    """``lambda_`` as a float, or ValueError when it is outside [0, 1]."""
+    value = float(lambda_)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"lambda_ must be in [0, 1], got {lambda_}")
+    return value
+
+
+def check_disagreement(kind: str) -> str:
+    """``kind`` itself, or ValueError when it is not one of :data:`DISAGREEMENTS`."""
+    if kind not in DISAGREEMENTS:
+        raise ValueError(f"Unknown disagreement {kind!r}: expected one of {DISAGREEMENTS}")
+    return kind
 
 
 # --------------------------------------------------------------------------------------
@@ -217,10 +237,9 @@ def disagreement_probability(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tens
     """
     if kind == "paper":
         p = 1.0 - th.exp(th.clamp(th.minimum(log_mu, log_pi), max=0.0))
-    elif kind == "coupling":
-        p = 1.0 - th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
     else:
-        raise ValueError(f"Unknown disagreement {kind!r}: expected one of {DISAGREEMENTS}")
+        check_disagreement(kind)
+        p = 1.0 - th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
     return th.where(_later_valid(mask), p, th.zeros_like(p))
 
 
@@ -258,7 +277,7 @@ def t4_traces(
 
 def effective_lengths(traces: th.Tensor) -> th.Tensor:
     """
-    ``1 + the number of leading non-zero traces c_1, c_2, ...`` (operators.md section 5).
+    ``1 + the number of leading non-zero traces c_1, c_2, ...`` (docs/operators.md section 5).
 
     :param traces: ``[B, K]``, already 0 past the valid length
     :return: ``[B]`` int64
@@ -281,8 +300,8 @@ class Traces(NamedTuple):
 class TraceResult(NamedTuple):
     """What :meth:`TraceOperator.compute` returns; every tensor is detached from any graph."""
 
-    targets: th.Tensor  # [B]
-    lengths: th.Tensor  # [B] int64, effective length (operators.md section 5)
+    targets: th.Tensor  # [B], or [B, N] when the values carry N quantiles (TraceOperator.complete)
+    lengths: th.Tensor  # [B] int64, effective length (docs/operators.md section 5)
     traces: th.Tensor  # [B, K], c_j (0 at column 0 and past the valid length)
     disagreement: th.Tensor | None  # [B, K] T4's p_j, None for the other operators
 
@@ -297,6 +316,12 @@ class TraceOperator(ABC):
     Operators of the Retrace family only need :meth:`traces`; the default
     :meth:`returns` is :func:`trace_return`.
 
+    What the rest of the package needs to know about an operator is declared here too, so that a
+    registered operator appears in RL Zoo, its Optuna sampler, the benchmark presets and the reports
+    without further edits: ``uses_lambda`` (whether ``lambda_`` changes its targets: the sampler tunes
+    it only then), ``label`` (its name in tables and plots) and ``order`` (its rank in reports and
+    presets, smaller first; ties by name).
+
     :param gamma: Discount factor, in [0, 1]
     :param lambda_: Trace decay, in [0, 1]
     """
@@ -304,15 +329,16 @@ class TraceOperator(ABC):
     name: ClassVar[str] = ""
     reads: ClassVar[frozenset[str]] = INPUTS
     bootstrap_all: ClassVar[bool] = True
+    uses_lambda: ClassVar[bool] = True
+    label: ClassVar[str] = ""
+    order: ClassVar[int] = 100
 
     def __init__(self, gamma: float, lambda_: float = 1.0) -> None:
-        gamma, lambda_ = float(gamma), float(lambda_)
+        gamma = float(gamma)
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if not 0.0 <= lambda_ <= 1.0:
-            raise ValueError(f"lambda_ must be in [0, 1], got {lambda_}")
         self.gamma = gamma
-        self.lambda_ = lambda_
+        self.lambda_ = check_lambda(lambda_)
 
     @property
     def reads_behaviour(self) -> bool:
@@ -364,12 +390,51 @@ class TraceOperator(ABC):
         """
         Targets, effective lengths, traces and (T4) disagreement probabilities.
 
-        All inputs are ``[B, K]``; see operators.md section 2 for their meaning.
+        All inputs are ``[B, K]``; see docs/operators.md section 2 for their meaning.
         Inputs the operator does not read may be ``None`` or hold anything.
         """
         tr = self.traces(mask, log_pi=log_pi, log_mu=log_mu, uniform=uniform, generator=generator)
-        targets = self.returns(rewards, terminations, mask, next_values, q_taken, tr.coefs)
-        return TraceResult(targets, effective_lengths(tr.coefs), tr.coefs, tr.disagreement)
+        return self.complete(tr, rewards, terminations, mask, next_values, q_taken)
+
+    @th.no_grad()
+    def complete(
+        self,
+        traces: Traces,
+        rewards: th.Tensor,
+        terminations: th.Tensor,
+        mask: th.Tensor,
+        next_values: th.Tensor,
+        q_taken: th.Tensor | None = None,
+    ) -> TraceResult:
+        """
+        The :class:`TraceResult` of segments whose traces are already drawn (the second half of
+        :meth:`compute`, for callers that need the traces first to decide which values to evaluate).
+
+        ``next_values`` and ``q_taken`` may carry a trailing dimension ``N`` (``[B, K, N]``, e.g. the
+        quantiles of a distributional critic): each of the ``N`` columns is then a target of its own,
+        all sharing the segment's rewards and traces, and ``targets`` is ``[B, N]``.
+        """
+        if next_values.dim() == 2:
+            targets = self.returns(rewards, terminations, mask, next_values, q_taken, traces.coefs)
+        else:
+            batch, horizon, n = next_values.shape
+
+            def per_column(x: th.Tensor) -> th.Tensor:  # [B, K] -> [B * N, K]
+                return x.repeat_interleave(n, dim=0)
+
+            def columns_first(x: th.Tensor) -> th.Tensor:  # [B, K, N] -> [B * N, K]
+                return x.permute(0, 2, 1).reshape(batch * n, horizon)
+
+            flat = self.returns(
+                per_column(rewards),
+                per_column(terminations),
+                per_column(mask),
+                columns_first(next_values),
+                None if q_taken is None else columns_first(q_taken),
+                per_column(traces.coefs),
+            )
+            targets = flat.reshape(batch, n)
+        return TraceResult(targets, effective_lengths(traces.coefs), traces.coefs, traces.disagreement)
 
     def targets(
         self,
@@ -397,6 +462,9 @@ class TraceOperator(ABC):
 
 
 OPERATORS: dict[str, type[TraceOperator]] = {}
+#: Functions called with the name of each operator registered from now on (the RL Zoo glue adds one, so that an
+#: operator registered after the zoo integration ran still gets its zoo algorithms).
+REGISTRATION_LISTENERS: list[Callable[[str], None]] = []
 _OperatorT = TypeVar("_OperatorT", bound=type[TraceOperator])
 
 
@@ -428,38 +496,67 @@ def register_operator(name: str, *, overwrite: bool = False) -> Callable[[_Opera
             raise ValueError(f"an operator named {name!r} is already registered ({OPERATORS[name].__name__})")
         OPERATORS[name] = cls
         cls.name = name
+        for listener in list(REGISTRATION_LISTENERS):
+            listener(name)
         return cls
 
     return decorator
 
 
-def make_operator(operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, **kwargs: object) -> TraceOperator:
+def operator_class(operator: str | TraceOperator) -> type[TraceOperator]:
+    """The class behind an operator name or instance (ValueError listing the registered names otherwise)."""
+    if isinstance(operator, TraceOperator):
+        return type(operator)
+    if isinstance(operator, str) and operator in OPERATORS:
+        return OPERATORS[operator]
+    raise ValueError(f"Unknown operator {operator!r}: expected one of {sorted(OPERATORS)} or a TraceOperator instance")
+
+
+def operator_options(operator: str | TraceOperator | type[TraceOperator]) -> frozenset[str] | None:
+    """
+    The constructor arguments of an operator beyond ``gamma`` and ``lambda_`` (``{"disagreement"}`` for
+    T4, empty for the others); ``None`` when the constructor takes ``**kwargs`` (any keyword).
+    """
+    cls = operator if isinstance(operator, type) else operator_class(operator)
+    parameters = inspect.signature(cls.__init__).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return None
+    return frozenset(parameters) - {"self", "gamma", "lambda_"}
+
+
+def operator_order(names: Iterable[str] | None = None) -> list[str]:
+    """Registered operator names (or ``names``, all registered) in report order: ``order``, then name."""
+    chosen = OPERATORS if names is None else [operator_class(name).name for name in names]
+    return sorted(chosen, key=lambda name: (OPERATORS[name].order, name))
+
+
+def make_operator(
+    operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, *, strict: bool = True, **kwargs: object
+) -> TraceOperator:
     """
     Build an operator from its registered name (an instance is returned as is,
     after checking that its ``gamma`` matches).
 
     Keyword arguments that the operator's constructor does not take (such as
-    ``disagreement`` for operators other than T4) are ignored only when they are
-    ``None``; otherwise they are an error.
+    ``disagreement`` for operators other than T4) are an error when ``strict`` and
+    not ``None``; with ``strict=False`` they are dropped (an algorithm passes its
+    whole trace configuration to whichever operator it was given).
 
     :param operator: a name from :data:`OPERATORS` or a :class:`TraceOperator`
     :param gamma: discount factor (owned by the algorithm)
     :param lambda_: trace decay
     """
+    cls = operator_class(operator)
     if isinstance(operator, TraceOperator):
         if not math.isclose(operator.gamma, float(gamma), rel_tol=0.0, abs_tol=1e-12):
             raise ValueError(f"the operator's gamma ({operator.gamma}) differs from the algorithm's gamma ({gamma})")
         return operator
-    if not isinstance(operator, str) or operator not in OPERATORS:
-        raise ValueError(f"Unknown operator {operator!r}: expected one of {sorted(OPERATORS)} or a TraceOperator instance")
-    cls = OPERATORS[operator]
-    accepted = inspect.signature(cls.__init__).parameters
-    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values())
+    accepted = operator_options(cls)
     options = {}
     for key, value in kwargs.items():
-        if key in accepted or takes_any:
+        if accepted is None or key in accepted:
             options[key] = value
-        elif value is not None:
+        elif strict and value is not None:
             raise ValueError(f"operator {operator!r} does not take {key!r}")
     return cls(gamma=gamma, lambda_=lambda_, **options)
 
@@ -479,6 +576,9 @@ class OneStep(TraceOperator):
 
     reads = frozenset({"rewards", "terminations", "next_values"})
     bootstrap_all = False
+    uses_lambda = False
+    label = "one-step"
+    order = 0
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(th.zeros(mask.shape, dtype=_float_dtype(mask), device=mask.device))
@@ -493,6 +593,9 @@ class NStep(TraceOperator):
 
     reads = frozenset({"rewards", "terminations", "mask", "next_values"})
     bootstrap_all = False
+    uses_lambda = False
+    label = "nstep"
+    order = 10
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(_later_valid(mask).to(_float_dtype(mask)))
@@ -506,6 +609,8 @@ class PengQLambda(TraceOperator):
     """Peng's Q(lambda) (Kozuno et al., 2021): trace ``lambda`` at every step, no correction."""
 
     reads = frozenset({"rewards", "terminations", "mask", "next_values"})
+    label = "PQL"
+    order = 20
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(_later_valid(mask).to(_float_dtype(mask)) * self.lambda_)
@@ -518,6 +623,9 @@ class PengQLambda(TraceOperator):
 class Retrace(TraceOperator):
     """Retrace (Munos et al., 2016): ``c_j = lambda * min(1, pi/mu)``."""
 
+    label = "Retrace"
+    order = 30
+
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         self._require(log_pi=log_pi, log_mu=log_mu)
         return Traces(retrace_traces(log_pi, log_mu, mask, self.lambda_))  # type: ignore[arg-type]
@@ -528,7 +636,7 @@ class T4(TraceOperator):
     """
     T4, Time To Truncate Trajectory: Retrace whose traces are ``lambda * A_j`` with
     ``A_j ~ Bernoulli(p_j)``, truncated at the first agreement or at the discount
-    horizon ``ceil(1 / (1 - gamma))`` (operators.md section 4).
+    horizon ``ceil(1 / (1 - gamma))`` (docs/operators.md section 4).
 
     :param gamma: Discount factor
     :param lambda_: Trace decay (the paper uses 0.7 on MuJoCo, 1 on Atari)
@@ -536,11 +644,12 @@ class T4(TraceOperator):
         (``1 - min(1, pi/mu)``, an unbiased estimate of the action-level TV distance)
     """
 
+    label = "T4"
+    order = 40
+
     def __init__(self, gamma: float, lambda_: float = 1.0, disagreement: str = "paper") -> None:
         super().__init__(gamma, lambda_)
-        if disagreement not in DISAGREEMENTS:
-            raise ValueError(f"Unknown disagreement {disagreement!r}: expected one of {DISAGREEMENTS}")
-        self.disagreement = disagreement
+        self.disagreement = check_disagreement(disagreement)
         self.horizon = discount_horizon(self.gamma)
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:

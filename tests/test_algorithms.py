@@ -191,7 +191,7 @@ def test_row_skipping_equals_operator_on_full_inputs():
         next_values = th.cat(model.critic_target(next_obs, means.clamp(-1, 1)), dim=1).min(dim=1).values
         q_taken = th.cat(model.critic_target(obs, actions), dim=1).min(dim=1).values
         target_means = model.actor_target(obs)
-        from sb3_t4.behaviour import clipped_gaussian_log_prob
+        from sb3_t4.densities import clipped_gaussian_log_prob
 
         log_pi = clipped_gaussian_log_prob(actions, target_means, model.target_policy_noise)
         full = model.trace_operator.compute(
@@ -301,7 +301,7 @@ def test_td3_ornstein_uhlenbeck_density_uses_the_state_before_the_step():
 
 
 def test_warmup_with_action_noise_density_integrates_to_one():
-    from sb3_t4.behaviour import uniform_plus_noise_log_prob
+    from sb3_t4.densities import uniform_plus_noise_log_prob
 
     for mean, std in ((0.0, 0.3), (0.4, 0.1), (-0.2, 1.5)):
         grid = th.linspace(-1, 1, 20_001, dtype=th.float64)[1:-1, None]
@@ -320,7 +320,7 @@ def test_warmup_with_action_noise_density_integrates_to_one():
 
 
 def test_td3_warmup_with_noise_records_the_uniform_plus_noise_density():
-    from sb3_t4.behaviour import uniform_plus_noise_log_prob
+    from sb3_t4.densities import uniform_plus_noise_log_prob
 
     model = tiny(TD3MultiStep, learning_starts=1_000, action_noise=NormalActionNoise(np.zeros(1), 0.5 * np.ones(1)))
     model.learn(100)

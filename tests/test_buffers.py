@@ -1,5 +1,5 @@
 """
-Tests of :class:`sb3_t4.SequenceReplayBuffer` against the contract ``shared/design/operators.md``
+Tests of :class:`sb3_t4.SequenceReplayBuffer` against the contract ``docs/operators.md``
 (section 1: segments; section 7: pitfalls).
 
 The buffers are filled with hand-made streams in which every stored value encodes

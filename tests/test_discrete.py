@@ -68,7 +68,7 @@ def test_dqn_retrace_cuts_at_non_greedy_actions():
     model = tiny(DQNMultiStep, operator="retrace", lambda_=0.8, learning_starts=0, gradient_steps=0)
     model.learn(300)
     data = model.replay_buffer.sample(64)
-    _, result = model._multistep_target(data)
+    result = model._multistep_target(data)
     with th.no_grad():
         greedy = model.q_net_target(data.observations.reshape(-1, 4)).argmax(dim=1).reshape(64, -1)
     later = later_valid(data.mask)
@@ -81,7 +81,8 @@ def test_qrdqn_quantiles_share_the_truncation_point():
     model.learn(300)
     data = model.replay_buffer.sample(32)
     th.manual_seed(3)
-    targets, result = model._multistep_target(data)
+    result = model._multistep_target(data)
+    targets = result.targets  # [B, N]
     th.manual_seed(3)
     uniform = th.rand(data.mask.shape)
     batch, horizon = data.mask.shape

@@ -1,5 +1,5 @@
 """
-Tests of the trace operators against the contract ``shared/design/operators.md`` (sections 1-6).
+Tests of the trace operators against the contract ``docs/operators.md`` (sections 1-6).
 
 Expected values come from an independent plain-Python reference (loops over segments and
 steps with Python floats, written from sections 3-5 of the contract), from the closed forms
@@ -42,7 +42,7 @@ VARIANT_IDS = ["one_step", "nstep", "pql", "retrace", "t4-paper", "t4-coupling"]
 
 
 # --------------------------------------------------------------------------------------
-# Plain-Python reference (operators.md sections 3, 4 and 5)
+# Plain-Python reference (docs/operators.md sections 3, 4 and 5)
 # --------------------------------------------------------------------------------------
 
 
@@ -246,7 +246,7 @@ def random_segments(batch_size: int, k: int, seed: int, dtype: th.dtype = th.flo
 
 
 def blind(batch: dict, name: str) -> dict:
-    """Write NaN into every input ``name`` does not read (operators.md section 2)."""
+    """Write NaN into every input ``name`` does not read (docs/operators.md section 2)."""
     out = {k: v.clone() for k, v in batch.items() if not k.startswith("_")}
     if name == "one_step":
         for key in ("rewards", "terminations", "next_values"):

@@ -10,7 +10,9 @@ one-step ``sac``/``td3`` baselines take the same entry with the trace keys remov
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+
+from sb3_t4.operators import DISAGREEMENTS, OPERATORS, operator_options, operator_order
 
 __all__ = ["PRESETS", "EnvBudget", "Preset", "Variant", "cap_variants", "estimate_cost", "get_preset"]
 
@@ -133,19 +135,36 @@ def _params(**params: str) -> tuple[tuple[str, str], ...]:
 
 
 def _operators(backbone: str) -> tuple[Variant, ...]:
-    """One-step, SB3's n_steps=5 (SAC/TD3's own n-step), nstep, pql, retrace, T4 (paper proxy), T4 (coupling proxy)."""
+    """
+    One-step, SB3's own ``n_steps=5``, then every registered operator but one-step in report order (``order``), with
+    one variant per disagreement proxy for the operators that take one (T4): for the built-in operators nstep, PQL,
+    Retrace, T4 (paper proxy) and T4 (coupling proxy).
+    """
     upper = backbone.upper()
-    return (
+    variants = [
         Variant(backbone, backbone, label=f"{upper} (one-step)"),
         Variant(f"{backbone}_n5", backbone, _params(n_steps="5"), label=f"{upper} SB3 n_steps=5"),
-        Variant(f"{backbone}_nstep", f"{backbone}_nstep", label=f"{upper}-nstep"),
-        Variant(f"{backbone}_pql", f"{backbone}_pql", label=f"{upper}-PQL"),
-        Variant(f"{backbone}_retrace", f"{backbone}_retrace", label=f"{upper}-Retrace"),
-        Variant(f"{backbone}_t4", f"{backbone}_t4", _params(disagreement="'paper'"), label=f"{upper}-T4 (paper p)"),
-        Variant(
-            f"{backbone}_t4_coupling", f"{backbone}_t4", _params(disagreement="'coupling'"), label=f"{upper}-T4 (coupling p)"
-        ),
-    )
+    ]
+    for operator in operator_order():
+        if operator == "one_step":
+            continue
+        label = f"{upper}-{OPERATORS[operator].label or operator}"
+        options = operator_options(operator)
+        if options is not None and "disagreement" in options:
+            for i, kind in enumerate(DISAGREEMENTS):
+                name = f"{backbone}_{operator}" if i == 0 else f"{backbone}_{operator}_{kind}"
+                variants.append(
+                    Variant(name, f"{backbone}_{operator}", _params(disagreement=f"'{kind}'"), f"{label} ({kind} p)")
+                )
+        else:
+            variants.append(Variant(f"{backbone}_{operator}", f"{backbone}_{operator}", label=label))
+    return tuple(variants)
+
+
+def _split(variants: Sequence[Variant]) -> dict[str, tuple[str, ...]]:
+    """``t4`` (the T4 variants, compared in the report with each baseline) and ``baselines`` (every other variant)."""
+    t4 = tuple(v.name for v in variants if v.algo.endswith("_t4"))
+    return {"t4": t4, "baselines": tuple(v.name for v in variants if v.name not in t4)}
 
 
 def cap_variants(backbone: str = "sac", caps: Sequence[int] = (3, 5, 10, 20)) -> tuple[Variant, ...]:
@@ -167,12 +186,13 @@ def cap_variants(backbone: str = "sac", caps: Sequence[int] = (3, 5, 10, 20)) ->
 
 MUJOCO = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
 
-_SAC_NAMES = tuple(variant.name for variant in _operators("sac"))
-
 #: ``policy_kwargs`` of the Hopper presets: the packaged MuJoCo network with torch's fused Adam for every variant,
 #: baselines included, so that wall-clock curves compare critic targets, not optimizer implementations (the update is
 #: the same Adam; ``fused`` only changes how it is computed).
 HOPPER_POLICY_KWARGS = "dict(net_arch=[256,256],optimizer_kwargs=dict(fused=True))"
+
+#: The hopper preset's comparison (the paper's Figure 4 variants but the uncorrected nstep, which the paper omits there).
+HOPPER_VARIANTS = ("sac", "sac_n5", "sac_pql", "sac_retrace", "sac_t4", "sac_t4_coupling")
 
 HOPPER_BUDGET = EnvBudget(
     "Hopper-v5", steps=40_000, eval_freq=2_000, eval_episodes=5, params=_params(policy_kwargs=HOPPER_POLICY_KWARGS)
@@ -184,86 +204,108 @@ def _hopper_ablation(caps: Sequence[int] = (3, 10, 20)) -> tuple[Variant, ...]:
     variants = []
     for cap in caps:
         variants.append(
-            Variant(f"sac_t4_cap{cap}", "sac_t4", _params(cap_length=str(cap), disagreement="'paper'"), label=f"SAC-T4 K={cap}")
+            Variant(
+                f"sac_t4_cap{cap}", "sac_t4", _params(cap_length=str(cap), disagreement="'paper'"), label=f"SAC-T4 K={cap}"
+            )
         )
         variants.append(Variant(f"sac_pql_cap{cap}", "sac_pql", _params(cap_length=str(cap)), label=f"SAC-PQL K={cap}"))
         variants.append(Variant(f"sac_n{cap}", "sac", _params(n_steps=str(cap)), label=f"SAC SB3 n_steps={cap}"))
     return tuple(variants)
 
 
-PRESETS: dict[str, Preset] = {
-    "quick": Preset(
-        name="quick",
-        description=(
-            "CPU-sized: Pendulum-v1 (4k steps) and InvertedPendulum-v5 (6k steps), 3 seeds, the seven SAC configurations "
-            "(one-step SAC, SB3's n_steps=5 SAC, nstep, Peng's Q(lambda), Retrace, T4 with each disagreement proxy), "
-            "YAML hyperparameters unchanged (budgets only). Measured: 52 minutes with 2 workers on a shared 2-core CPU."
+def _build_presets() -> dict[str, Preset]:
+    """The presets for the operators registered now (``quick`` and ``paper`` include every registered operator)."""
+    quick_variants = _operators("sac")
+    paper_variants = _operators("sac") + _operators("td3")
+    return {
+        "quick": Preset(
+            name="quick",
+            description=(
+                "CPU-sized: Pendulum-v1 (4k steps) and InvertedPendulum-v5 (6k steps), 3 seeds, the seven SAC configurations "
+                "(one-step SAC, SB3's n_steps=5 SAC, nstep, Peng's Q(lambda), Retrace, T4 with each disagreement proxy), "
+                "YAML hyperparameters unchanged (budgets only). Measured: 52 minutes with 2 workers on a shared 2-core CPU."
+            ),
+            variants=quick_variants,
+            envs=(
+                EnvBudget("Pendulum-v1", steps=4_000, eval_freq=500, eval_episodes=5),
+                EnvBudget("InvertedPendulum-v5", steps=6_000, eval_freq=1_000, eval_episodes=5),
+            ),
+            seeds=(0, 1, 2),
+            **_split(quick_variants),
         ),
-        variants=_operators("sac"),
-        envs=(
-            EnvBudget("Pendulum-v1", steps=4_000, eval_freq=500, eval_episodes=5),
-            EnvBudget("InvertedPendulum-v5", steps=6_000, eval_freq=1_000, eval_episodes=5),
+        "ablation": Preset(
+            name="ablation",
+            description=(
+                "CPU-sized cap-length ablation (Figure 1a): cap_length in {3, 5, 10, 20} for SAC-T4, SAC-PQL and SAC-nstep "
+                "on Pendulum-v1 (4k steps) and InvertedPendulum-v5 (6k steps), 3 seeds (72 runs, about 70-90 minutes with 2 "
+                "workers on a 2-core CPU by the estimate below; likely 2-3 hours on a shared one, as quick ran ~2.4x slower)."
+            ),
+            variants=cap_variants("sac"),
+            envs=(
+                EnvBudget("Pendulum-v1", steps=4_000, eval_freq=500, eval_episodes=5),
+                EnvBudget("InvertedPendulum-v5", steps=6_000, eval_freq=1_000, eval_episodes=5),
+            ),
+            seeds=(0, 1, 2),
+            t4=("sac_t4_cap5",),
+            baselines=("sac_pql_cap5", "sac_nstep_cap5"),
         ),
-        seeds=(0, 1, 2),
-        t4=("sac_t4", "sac_t4_coupling"),
-        baselines=("sac", "sac_n5", "sac_nstep", "sac_pql", "sac_retrace"),
-    ),
-    "ablation": Preset(
-        name="ablation",
-        description=(
-            "CPU-sized cap-length ablation (Figure 1a): cap_length in {3, 5, 10, 20} for SAC-T4, SAC-PQL and SAC-nstep "
-            "on Pendulum-v1 (4k steps) and InvertedPendulum-v5 (6k steps), 3 seeds (72 runs, about 70-90 minutes with 2 "
-            "workers on a 2-core CPU by the estimate below; likely 2-3 hours on a shared one, as quick ran ~2.4x slower)."
+        "hopper": Preset(
+            name="hopper",
+            description=(
+                "The paper's Figure 4 comparison sized for a 2-core CPU: Hopper-v5 with the packaged MuJoCo hyperparameters "
+                "(Tables 2-3: batch 100, lr 1e-3, learning_starts 10000, K=5, lambda 0.7), 40k env steps, 5 seeds, evaluation "
+                "every 2k steps (5 episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-Retrace, SAC-T4 with each "
+                "proxy; every variant with torch's fused Adam."
+            ),
+            variants=tuple(v for v in _operators("sac") if v.name in HOPPER_VARIANTS),
+            envs=(HOPPER_BUDGET,),
+            seeds=(0, 1, 2, 3, 4),
+            t4=("sac_t4", "sac_t4_coupling"),
+            baselines=("sac", "sac_n5", "sac_pql", "sac_retrace"),
         ),
-        variants=cap_variants("sac"),
-        envs=(
-            EnvBudget("Pendulum-v1", steps=4_000, eval_freq=500, eval_episodes=5),
-            EnvBudget("InvertedPendulum-v5", steps=6_000, eval_freq=1_000, eval_episodes=5),
+        "hopper-ablation": Preset(
+            name="hopper-ablation",
+            description=(
+                "Cap-length ablation on Hopper-v5 (Figure 1a): K in {3, 10, 20} for SAC-T4 (paper proxy), SAC-PQL and SB3's "
+                "SAC n_steps=K, the hopper preset's budget and hyperparameters, 3 seeds; K=5 comes from the hopper runs "
+                "(analyse both presets together)."
+            ),
+            variants=_hopper_ablation(),
+            envs=(HOPPER_BUDGET,),
+            seeds=(0, 1, 2),
         ),
-        seeds=(0, 1, 2),
-        t4=("sac_t4_cap5",),
-        baselines=("sac_pql_cap5", "sac_nstep_cap5"),
-    ),
-    "hopper": Preset(
-        name="hopper",
-        description=(
-            "The paper's Figure 4 comparison sized for a 2-core CPU: Hopper-v5 with the packaged MuJoCo hyperparameters "
-            "(Tables 2-3: batch 100, lr 1e-3, learning_starts 10000, K=5, lambda 0.7), 40k env steps, 5 seeds, evaluation "
-            "every 2k steps (5 episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-Retrace, SAC-T4 with each proxy; "
-            "every variant with torch's fused Adam."
+        "paper": Preset(
+            name="paper",
+            description=(
+                "The paper's protocol (Section 5, Appendix D.1): Hopper, HalfCheetah, Walker2d, Ant, Humanoid "
+                "(-v5) at 1M steps, 10 seeds, SAC and TD3 backbones with one-step, SB3 n_steps=5, nstep, PQL, "
+                "Retrace and T4 (both proxies), plus the SAC cap-length ablation (cap 3, 10, 20 for t4, pql and "
+                "nstep; cap 5 is the main runs) on Hopper-v5; evaluation every 5000 steps, 10 episodes. See "
+                "estimate_cost() for its price."
+            ),
+            variants=paper_variants + tuple(v for v in cap_variants("sac") if not v.name.endswith("cap5")),
+            envs=tuple(EnvBudget(env, steps=1_000_000, eval_freq=5_000, eval_episodes=10) for env in MUJOCO),
+            seeds=tuple(range(10)),
+            **_split(paper_variants),
         ),
-        variants=tuple(v for v in _operators("sac") if v.name != "sac_nstep"),
-        envs=(HOPPER_BUDGET,),
-        seeds=(0, 1, 2, 3, 4),
-        t4=("sac_t4", "sac_t4_coupling"),
-        baselines=("sac", "sac_n5", "sac_pql", "sac_retrace"),
-    ),
-    "hopper-ablation": Preset(
-        name="hopper-ablation",
-        description=(
-            "Cap-length ablation on Hopper-v5 (Figure 1a): K in {3, 10, 20} for SAC-T4 (paper proxy), SAC-PQL and SB3's "
-            "SAC n_steps=K, the hopper preset's budget and hyperparameters, 3 seeds; K=5 comes from the hopper runs "
-            "(analyse both presets together)."
-        ),
-        variants=_hopper_ablation(),
-        envs=(HOPPER_BUDGET,),
-        seeds=(0, 1, 2),
-    ),
-    "paper": Preset(
-        name="paper",
-        description=(
-            "The paper's protocol (Section 5, Appendix D.1): Hopper, HalfCheetah, Walker2d, Ant, Humanoid (-v5) at 1M steps, "
-            "10 seeds, SAC and TD3 backbones with one-step, SB3 n_steps=5, nstep, PQL, Retrace and T4 (both proxies), "
-            "plus the SAC cap-length ablation (cap 3, 10, 20 for t4, pql and nstep; cap 5 is the main runs) on Hopper-v5; "
-            "evaluation every 5000 steps, 10 episodes. See estimate_cost() for its price."
-        ),
-        variants=_operators("sac") + _operators("td3") + tuple(v for v in cap_variants("sac") if not v.name.endswith("cap5")),
-        envs=tuple(EnvBudget(env, steps=1_000_000, eval_freq=5_000, eval_episodes=10) for env in MUJOCO),
-        seeds=tuple(range(10)),
-        t4=("sac_t4", "sac_t4_coupling", "td3_t4", "td3_t4_coupling"),
-        baselines=tuple(v.name for v in _operators("sac") + _operators("td3") if "t4" not in v.name),
-    ),
-}
+    }
+
+
+class _LivePresets(Mapping[str, Preset]):
+    """The presets as a read-only mapping rebuilt on access, so that it follows the operator registry."""
+
+    def __getitem__(self, name: str) -> Preset:
+        return _build_presets()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(_build_presets())
+
+    def __len__(self) -> int:
+        return len(_build_presets())
+
+
+#: Preset name -> preset.
+PRESETS: Mapping[str, Preset] = _LivePresets()
 
 #: The paper preset's cap ablation runs on Hopper only (Figure 1a); the runner skips these variants elsewhere.
 ENV_ONLY: dict[str, dict[str, tuple[str, ...]]] = {

@@ -5,7 +5,7 @@ Layout under ``log_dir`` (one folder per run, keyed by preset, variant, env and 
 
     <log_dir>/<preset>/<variant>/<env>/seed_<seed>/
         train.log                    the zoo's stdout and stderr
-        hyperparams.yml              (one-step sac/td3 only) the YAML entry passed with -conf
+        hyperparams.yml              (the zoo's own one-step algorithms) the YAML entry passed with -conf
         zoo/<algo>/<env>_1/          RL Zoo's own run folder: evaluations.npz, 0.monitor.csv, <env>/config.yml, ...
         tb/<env>/<Class>_1/          TensorBoard (train/trace_length, train/trace_coef, train/disagreement, ...)
         done.json                    written last, after the zoo exited with status 0: the run is finished
@@ -34,7 +34,7 @@ import yaml
 
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
 
-__all__ = ["RunSpec", "baseline_config", "plan", "run_preset", "versions"]
+__all__ = ["RunSpec", "baseline_config", "is_zoo_baseline", "plan", "run_preset", "versions"]
 
 TRACE_KEYS = ("operator", "cap_length", "lambda_", "disagreement")
 DONE = "done.json"
@@ -83,7 +83,7 @@ class RunSpec:
         command += ["-n", str(self.budget.steps), "--seed", str(self.seed), "-f", "zoo", "-tb", "tb"]
         command += ["--eval-freq", str(self.budget.eval_freq), "--eval-episodes", str(self.budget.eval_episodes)]
         command += ["--n-eval-envs", "1", "--num-threads", "1"]
-        if self.variant.algo in ("sac", "td3"):
+        if is_zoo_baseline(self.variant.algo):
             command += ["-conf", "hyperparams.yml"]
         params = self.params()
         if params:
@@ -91,9 +91,16 @@ class RunSpec:
         return command
 
 
+def is_zoo_baseline(algo: str) -> bool:
+    """Whether ``algo`` is one of the zoo's own one-step algorithms that sb3_t4 has a backbone for (``sac``, ``dqn``, ...)."""
+    from sb3_t4.zoo.algorithms import BACKBONES
+
+    return algo in BACKBONES
+
+
 def baseline_config(algo: str, env: str) -> dict[str, Any]:
     """
-    The YAML entry of a one-step baseline (``sac``/``td3``): sb3_t4's ``<algo>_t4.yml`` entry for ``env`` (or its
+    The YAML entry of a one-step baseline (``sac``, ``td3``, ``dqn``, ``qrdqn``): sb3_t4's ``<algo>_t4.yml`` entry for ``env`` (or its
     ``default``) with the trace keys removed, so that the baseline and the multi-step variants share every other
     hyperparameter (for Pendulum-v1 this is exactly the zoo's own ``sac.yml`` entry).
     """
@@ -172,7 +179,7 @@ class _Job:
         if folder.exists():  # interrupted or failed before: start clean
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
-        if spec.variant.algo in ("sac", "td3"):
+        if is_zoo_baseline(spec.variant.algo):
             with open(folder / "hyperparams.yml", "w") as file:
                 yaml.safe_dump(baseline_config(spec.variant.algo, spec.env), file)
         self.command = spec.command(folder)

@@ -1,0 +1,89 @@
+"""
+The continuous-action (Box) part of the multi-step backbones SAC and TD3: ``log beta`` of the stored actions,
+including SB3's uniform warm-up and Gaussian action noise, and the stacked pass of the twin target critic.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.noise import ActionNoise
+
+from sb3_t4.algorithms.base import MultiStepMixin, scatter_rows
+from sb3_t4.buffers import SequenceSamples
+from sb3_t4.densities import is_gaussian_noise, noise_gaussian, uniform_log_prob, uniform_plus_noise_log_prob
+from sb3_t4.operators import TraceOperator, operator_class
+
+__all__ = ["ContinuousMultiStepMixin", "check_behaviour_noise"]
+
+
+class ContinuousMultiStepMixin(MultiStepMixin):
+    """
+    :class:`~sb3_t4.algorithms.base.MultiStepMixin` for Box actions (SAC, TD3).
+
+    ``log beta`` of a buffer action: SB3's uniform warm-up draw on ``[-1, 1]^d`` (convolved with the
+    action noise, if any), then the backbone's :meth:`_policy_log_prob`.
+    """
+
+    def _sample_with_log_prob(
+        self, learning_starts: int, action_noise: ActionNoise | None, n_envs: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        warmup = self._in_warmup(learning_starts)
+        action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        # Read the noise's distribution before it is drawn (Ornstein-Uhlenbeck steps when called)
+        noise = None if action_noise is None else noise_gaussian(action_noise, n_envs, action_dim)
+        action, buffer_action = self._host_sample_action(learning_starts, action_noise, n_envs)
+        actions = th.as_tensor(np.asarray(buffer_action, dtype=np.float64).reshape(n_envs, action_dim))
+        if not warmup:
+            log_prob = self._policy_log_prob(actions, action_noise, noise)
+        elif action_noise is None:
+            log_prob = uniform_log_prob(n_envs, action_dim)
+        elif noise is None:
+            log_prob = np.full(n_envs, np.nan, dtype=np.float32)
+        else:
+            log_prob = uniform_plus_noise_log_prob(actions, th.as_tensor(noise[0]), th.as_tensor(noise[1])).numpy()
+        return action, buffer_action, log_prob
+
+    @abstractmethod
+    def _policy_log_prob(
+        self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> np.ndarray:
+        """``log beta(a | s)`` ``[n_envs]`` of the stored actions ``[n_envs, d]`` after warm-up (NaN where unknown)."""
+
+    def _target_critic_rows(
+        self,
+        data: SequenceSamples,
+        v_rows: th.Tensor,
+        next_actions: th.Tensor,
+        q_rows: th.Tensor | None,
+    ) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        ``min_j Qbar_j`` at ``(s_{i+1}, next_actions)`` on ``v_rows`` and at the stored ``(s_j, a_j)``
+        on ``q_rows``, in one stacked pass of the target critic.
+
+        :return: ``[B, K]`` bootstrap Q-values and ``[B, K]`` ``q_taken`` (``None`` without ``q_rows``),
+            NaN outside their rows
+        """
+        obs_rows, action_rows = [data.next_observations[v_rows]], [next_actions]
+        if q_rows is not None:
+            obs_rows.append(data.observations[q_rows])
+            action_rows.append(data.actions[q_rows])
+        critic_target = self.critic_target  # type: ignore[attr-defined]
+        q_values = th.cat(critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
+        q_min = th.min(q_values, dim=1).values
+        n_bootstrap = next_actions.shape[0]
+        next_q = scatter_rows(v_rows, q_min[:n_bootstrap])
+        q_taken = None if q_rows is None else scatter_rows(q_rows, q_min[n_bootstrap:])
+        return next_q, q_taken
+
+
+def check_behaviour_noise(operator: str | TraceOperator, action_noise: ActionNoise | None) -> None:
+    """Refuse action noise whose density is unknown when the operator reads the behaviour policy."""
+    cls = operator_class(operator)
+    if "log_mu" in cls.reads and not is_gaussian_noise(action_noise):
+        raise ValueError(
+            f"operator {cls.name!r} reads the behaviour log-probability, which is unknown for "
+            f"{type(action_noise).__name__}; use NormalActionNoise, OrnsteinUhlenbeckActionNoise or no noise"
+        )

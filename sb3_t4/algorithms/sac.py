@@ -1,0 +1,289 @@
+"""SAC with multi-step targets from a trace operator (T4 by default)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SACPolicy
+from torch.nn import functional as F
+
+from sb3_t4.algorithms.base import successor_to_step
+from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
+from sb3_t4.buffers import SequenceSamples
+from sb3_t4.operators import TraceOperator, TraceResult, operator_class
+
+__all__ = ["SACMultiStep"]
+
+SelfSACMultiStep = TypeVar("SelfSACMultiStep", bound="SACMultiStep")
+
+
+class SACMultiStep(ContinuousMultiStepMixin, SAC):
+    """
+    Soft Actor-Critic whose critic target is a multi-step trace operator over
+    segments of replayed experience: T4 (Time To Truncate Trajectory, "Stochastic
+    Truncation for Multi-Step Off-Policy RL"), Retrace, Peng's Q(lambda),
+    uncorrected n-step or one-step.
+
+    Everything else is SAC (Haarnoja et al., 2018) as in Stable-Baselines3: the
+    critic is regressed at ``(s_0, a_0)`` of each segment, the actor and the entropy
+    coefficient are updated at ``s_0`` only, and the target networks by Polyak averaging.
+
+    The target policy ``pi`` of the traces is the current actor: ``log_pi`` is SB3's
+    squashed-Gaussian log-density of the stored action (inverse tanh), the same
+    formula as the behaviour log-probability recorded at collection. Warm-up
+    actions are uniform on the box (``-d log 2``). gSDE and extra action noise
+    make the behaviour density unknown; they are refused for the operators that read it.
+
+    :param operator: Name of a registered operator (``"t4"``, ``"retrace"``, ``"pql"``,
+        ``"nstep"``, ``"one_step"`` or a user-registered one) or a
+        :class:`~sb3_t4.operators.TraceOperator` instance whose ``gamma`` equals ``gamma``
+    :param cap_length: ``K``, the maximum segment length (default 5, the paper's Table 3)
+    :param lambda_: Trace decay in [0, 1] (default 0.7, the paper's Table 3; ignored by
+        ``one_step`` and ``nstep``)
+    :param disagreement: T4's disagreement proxy: ``"paper"`` (Eq. 16) or ``"coupling"``
+        (ignored by the other operators)
+
+    The remaining parameters are SAC's, unchanged (see :class:`stable_baselines3.SAC`),
+    except ``n_steps``, which must stay 1 (use ``operator="nstep"`` instead), and
+    ``replay_buffer_class``, which must be a :class:`~sb3_t4.SequenceReplayBuffer`.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: SACPolicy
+
+    def __init__(
+        self,
+        policy: str | type[SACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        operator: str | TraceOperator = "t4",
+        cap_length: int = 5,
+        lambda_: float = 0.7,
+        disagreement: str = "paper",
+        _init_setup_model: bool = True,
+    ):
+        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
+            operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
+        )
+        if operator_class(operator).reads & {"log_mu", "log_pi"}:
+            if use_sde:
+                raise ValueError(
+                    f"operator {operator_class(operator).name!r} reads policy densities, which gSDE's correlated "
+                    "exploration does not provide; use use_sde=False or operator='nstep'/'pql'/'one_step'"
+                )
+            if action_noise is not None:
+                raise ValueError(
+                    f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for SAC "
+                    "with extra action noise (a squashed Gaussian convolved with the noise); use action_noise=None"
+                )
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=1,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ collection
+
+    def _policy_log_prob(
+        self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> np.ndarray:
+        if self.use_sde or action_noise is not None:
+            return np.full(actions.shape[0], np.nan, dtype=np.float32)
+        with th.no_grad():
+            mean, log_std, _ = self.actor.get_action_dist_params(self._observation_tensor())
+            dist = self.actor.action_dist.proba_distribution(mean, log_std)
+            return dist.log_prob(actions.to(mean.dtype)).cpu().numpy()
+
+    # ------------------------------------------------------------------ training
+
+    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
+        """
+        The operator's target for each segment (no gradient).
+
+        ``next_values[b, i] = min_j Qbar_j(s_{i+1}, a~) - alpha log pi(a~ | s_{i+1})`` with
+        ``a~ ~ pi(. | s_{i+1})``, ``q_taken[b, j] = min_j Qbar_j(s_j, a_j)`` and
+        ``log_pi[b, j] = log pi(a_j | s_j)``. One actor pass covers ``s_1 .. s_L`` (the
+        distribution at ``s_{i+1}`` serves both the bootstrap sample and ``log_pi`` of
+        ``a_{i+1}``); it is skipped for operators that do not read ``log_pi``, and the
+        critic is evaluated only at the rows the operator reads (for T4, up to its sampled
+        truncation point), in one stacked pass.
+        """
+        assert ent_coef is not None, "SAC's target needs the entropy coefficient"
+        op = self.trace_operator
+        mask = data.mask > 0  # [B, K]
+        log_pi = None
+        params = None
+        if op.reads_target_policy:
+            mean, log_std, _ = self.actor.get_action_dist_params(data.next_observations[mask])  # [n_valid, d]
+            dist = self.actor.action_dist.proba_distribution(mean, log_std)
+            successor_actions = th.roll(data.actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
+            log_pi = successor_to_step(mask, dist.log_prob(successor_actions))
+            params = (mean, log_std)
+        log_mu = data.log_probs if op.reads_behaviour else None
+        traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
+        v_rows, q_rows = self._target_rows(traces.coefs)
+
+        if params is None:
+            # (with gSDE, dist_kwargs carries the latent features of these rows)
+            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(data.next_observations[v_rows])
+        else:
+            keep = v_rows[mask]
+            mean_v, log_std_v, dist_kwargs = params[0][keep], params[1][keep], {}
+        next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
+        next_values, q_taken = self._target_critic_rows(data, v_rows, next_actions, q_rows)
+        next_values[v_rows] -= ent_coef * next_log_prob
+        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """As :meth:`stable_baselines3.SAC.train`, except the critic target comes from :meth:`_multistep_target`."""
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers += [self.ent_coef_optimizer]
+        self._update_learning_rate(optimizers)
+
+        ent_coef_losses, ent_coefs = [], []
+        actor_losses, critic_losses = [], []
+
+        for gradient_step in range(gradient_steps):
+            replay_data: SequenceSamples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr,assignment]
+            observations, actions = replay_data.observations[:, 0], replay_data.actions[:, 0]
+
+            if self.use_sde:
+                self.actor.reset_noise()
+
+            actions_pi, log_prob = self.actor.action_log_prob(observations)
+            log_prob = log_prob.reshape(-1, 1)
+
+            ent_coef_loss = None
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef = th.exp(self.log_ent_coef.detach())
+                assert isinstance(self.target_entropy, float)
+                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                ent_coef_losses.append(ent_coef_loss.item())
+            else:
+                ent_coef = self.ent_coef_tensor
+            ent_coefs.append(ent_coef.item())
+
+            if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+
+            with th.no_grad():
+                result = self._multistep_target(replay_data, ent_coef)
+                target_q_values = result.targets.reshape(-1, 1)
+            self._accumulate_trace_stats(result, replay_data.mask)
+
+            current_q_values = self.critic(observations, actions)
+            critic_loss = 0.5 * sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
+            assert isinstance(critic_loss, th.Tensor)
+            critic_losses.append(critic_loss.item())
+
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            q_values_pi = th.cat(self.critic(observations, actions_pi), dim=1)
+            min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
+            actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
+            actor_losses.append(actor_loss.item())
+
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+
+            if gradient_step % self.target_update_interval == 0:
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+
+        self._n_updates += gradient_steps
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", np.mean(ent_coefs))
+        self.logger.record("train/actor_loss", np.mean(actor_losses))
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+        if len(ent_coef_losses) > 0:
+            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
+        self._record_trace_stats()
+
+    def learn(
+        self: SelfSACMultiStep,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "SACMultiStep",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfSACMultiStep:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )

@@ -1,0 +1,253 @@
+"""TD3 with multi-step targets from a trace operator (T4 by default)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3 import TD3
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.td3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TD3Policy
+from torch.nn import functional as F
+
+from sb3_t4.algorithms.base import successor_to_step
+from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
+from sb3_t4.buffers import SequenceSamples
+from sb3_t4.densities import clipped_gaussian_log_prob
+from sb3_t4.operators import TraceOperator, TraceResult, operator_class
+
+__all__ = ["TD3MultiStep"]
+
+SelfTD3MultiStep = TypeVar("SelfTD3MultiStep", bound="TD3MultiStep")
+
+
+class TD3MultiStep(ContinuousMultiStepMixin, TD3):
+    """
+    Twin Delayed DDPG whose critic target is a multi-step trace operator over
+    segments of replayed experience: T4 (Time To Truncate Trajectory, "Stochastic
+    Truncation for Multi-Step Off-Policy RL"), Retrace, Peng's Q(lambda),
+    uncorrected n-step or one-step.
+
+    Everything else is TD3 (Fujimoto et al., 2018) as in Stable-Baselines3: clipped
+    target-policy smoothing for the bootstrap values, delayed actor and target updates,
+    the critic regressed and the actor updated at ``s_0`` of each segment.
+
+    Densities (docs/operators.md section 2):
+
+    - behaviour ``beta``: the actor's output at collection plus the exploration noise,
+      clipped to the box (NormalActionNoise: its Gaussian; Ornstein-Uhlenbeck: the
+      Gaussian of its next value given its current state; no noise: deterministic,
+      ``log_mu = +inf``, so Retrace's traces are 0); a stored action at a bound
+      carries the Gaussian mass beyond it;
+    - target ``pi`` for the traces: the *target* actor's output with a Gaussian of
+      width ``target_policy_noise``, clipped to the box. The smoothing noise's own clip
+      at ``+-target_noise_clip`` is ignored in this density. ``target_policy_noise = 0``
+      is refused for the operators that read ``log_pi``.
+
+    :param operator: Name of a registered operator (``"t4"``, ``"retrace"``, ``"pql"``,
+        ``"nstep"``, ``"one_step"`` or a user-registered one) or a
+        :class:`~sb3_t4.operators.TraceOperator` instance whose ``gamma`` equals ``gamma``
+    :param cap_length: ``K``, the maximum segment length (default 5, the paper's Table 2)
+    :param lambda_: Trace decay in [0, 1] (default 0.7, the paper's Table 2; ignored by
+        ``one_step`` and ``nstep``)
+    :param disagreement: T4's disagreement proxy: ``"paper"`` (Eq. 16) or ``"coupling"``
+
+    The remaining parameters are TD3's, unchanged (see :class:`stable_baselines3.TD3`),
+    except ``n_steps``, which must stay 1 (use ``operator="nstep"`` instead), and
+    ``replay_buffer_class``, which must be a :class:`~sb3_t4.SequenceReplayBuffer`.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: TD3Policy
+
+    def __init__(
+        self,
+        policy: str | type[TD3Policy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        policy_delay: int = 2,
+        target_policy_noise: float = 0.2,
+        target_noise_clip: float = 0.5,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        operator: str | TraceOperator = "t4",
+        cap_length: int = 5,
+        lambda_: float = 0.7,
+        disagreement: str = "paper",
+        _init_setup_model: bool = True,
+    ):
+        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
+            operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
+        )
+        check_behaviour_noise(operator, action_noise)
+        if "log_pi" in operator_class(operator).reads and not target_policy_noise > 0:
+            raise ValueError(
+                f"operator {operator_class(operator).name!r} reads log pi, the density of the target actor with "
+                f"Gaussian smoothing of width target_policy_noise; it must be > 0, got {target_policy_noise}"
+            )
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=1,
+            policy_delay=policy_delay,
+            target_policy_noise=target_policy_noise,
+            target_noise_clip=target_noise_clip,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ collection
+
+    def _policy_log_prob(
+        self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> np.ndarray:
+        if action_noise is None:
+            return np.full(actions.shape[0], np.inf, dtype=np.float32)
+        if noise is None:
+            return np.full(actions.shape[0], np.nan, dtype=np.float32)
+        with th.no_grad():
+            mean = self.actor(self._observation_tensor()).to(th.float64).cpu()
+        noise_mean, noise_std = th.as_tensor(noise[0]), th.as_tensor(noise[1])
+        return clipped_gaussian_log_prob(actions, mean + noise_mean, noise_std).numpy()
+
+    # ------------------------------------------------------------------ training
+
+    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
+        """
+        The operator's target for each segment (no gradient).
+
+        ``next_values[b, i] = min_j Qbar_j(s_{i+1}, clip(mubar(s_{i+1}) + clip(eps, -c, c), -1, 1))``,
+        ``q_taken[b, j] = min_j Qbar_j(s_j, a_j)``, and ``log_pi[b, j]`` the clipped Gaussian
+        ``N(mubar(s_j), target_policy_noise^2)`` at ``a_j``. One target-actor pass covers
+        ``s_1 .. s_L`` when ``log_pi`` is read; the critic is evaluated only at the rows the
+        operator reads, in one stacked pass.
+        """
+        op = self.trace_operator
+        mask = data.mask > 0  # [B, K]
+        log_pi = None
+        target_means = None
+        if op.reads_target_policy:
+            target_means = self.actor_target(data.next_observations[mask])  # [n_valid, d]
+            successor_actions = th.roll(data.actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
+            log_pi = successor_to_step(
+                mask, clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
+            )
+        log_mu = data.log_probs if op.reads_behaviour else None
+        traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
+        v_rows, q_rows = self._target_rows(traces.coefs)
+
+        if target_means is None:
+            means_v = self.actor_target(data.next_observations[v_rows])
+        else:
+            means_v = target_means[v_rows[mask]]
+        smoothing = th.empty_like(means_v).normal_(0, self.target_policy_noise)
+        smoothing = smoothing.clamp(-self.target_noise_clip, self.target_noise_clip)
+        next_actions = (means_v + smoothing).clamp(-1, 1)
+        next_values, q_taken = self._target_critic_rows(data, v_rows, next_actions, q_rows)
+        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """As :meth:`stable_baselines3.TD3.train`, except the critic target comes from :meth:`_multistep_target`."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+
+        actor_losses, critic_losses = [], []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            replay_data: SequenceSamples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr,assignment]
+            observations, actions = replay_data.observations[:, 0], replay_data.actions[:, 0]
+
+            with th.no_grad():
+                result = self._multistep_target(replay_data)
+                target_q_values = result.targets.reshape(-1, 1)
+            self._accumulate_trace_stats(result, replay_data.mask)
+
+            current_q_values = self.critic(observations, actions)
+            critic_loss = sum(F.mse_loss(current_q, target_q_values) for current_q in current_q_values)
+            assert isinstance(critic_loss, th.Tensor)
+            critic_losses.append(critic_loss.item())
+
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            if self._n_updates % self.policy_delay == 0:
+                actor_loss = -self.critic.q1_forward(observations, self.actor(observations)).mean()
+                actor_losses.append(actor_loss.item())
+
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if len(actor_losses) > 0:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+        self._record_trace_stats()
+
+    def learn(
+        self: SelfTD3MultiStep,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "TD3MultiStep",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfTD3MultiStep:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )

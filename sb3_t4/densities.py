@@ -1,0 +1,122 @@
+"""
+Log-densities of stored actions (docs/operators.md section 2, "Densities and log-probabilities").
+
+Actions live in the policy's scaled space ``[-1, 1]^d``. Wherever a Gaussian is
+clipped to the box, a dimension stored exactly at a bound carries the probability
+mass beyond that bound (an atom) instead of a density; interior dimensions use the
+density. Dimensions are independent and their log-terms are summed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.noise import (
+    ActionNoise,
+    NormalActionNoise,
+    OrnsteinUhlenbeckActionNoise,
+    VectorizedActionNoise,
+)
+
+__all__ = [
+    "clipped_gaussian_log_prob",
+    "is_gaussian_noise",
+    "noise_gaussian",
+    "uniform_log_prob",
+    "uniform_plus_noise_log_prob",
+]
+
+_LOG_2 = math.log(2.0)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def clipped_gaussian_log_prob(actions: th.Tensor, mean: th.Tensor, std: th.Tensor | float) -> th.Tensor:
+    """
+    ``log`` density of ``clip(N(mean, std^2), -1, 1)`` at ``actions``, atoms at the bounds.
+
+    :param actions: ``[N, d]`` stored actions in ``[-1, 1]``
+    :param mean: ``[N, d]``
+    :param std: ``[N, d]`` or a positive scalar
+    :return: ``[N]``
+    """
+    std_t = th.as_tensor(std, dtype=mean.dtype, device=mean.device).expand_as(mean)
+    z = (actions - mean) / std_t
+    interior = -0.5 * z**2 - th.log(std_t) - _HALF_LOG_2PI
+    upper = th.special.log_ndtr((mean - 1.0) / std_t)  # log P(N >= 1)
+    lower = th.special.log_ndtr((-1.0 - mean) / std_t)  # log P(N <= -1)
+    per_dim = th.where(actions >= 1.0, upper, th.where(actions <= -1.0, lower, interior))
+    return per_dim.sum(dim=-1)
+
+
+def _integrated_ndtr(x: th.Tensor) -> th.Tensor:
+    """Antiderivative of the standard normal CDF: ``x Phi(x) + phi(x)``."""
+    return x * th.special.ndtr(x) + th.exp(-0.5 * x**2 - _HALF_LOG_2PI)
+
+
+def uniform_plus_noise_log_prob(actions: th.Tensor, noise_mean: th.Tensor, noise_std: th.Tensor) -> th.Tensor:
+    """
+    ``log`` density of ``clip(u + n, -1, 1)`` with ``u ~ U(-1, 1)`` and ``n ~ N(m, s^2)``
+    (SB3's warm-up draw when action noise is set), atoms at the bounds.
+
+    Inside: ``(Phi((1 - x) / s) - Phi((-1 - x) / s)) / 2`` with ``x = a - m``; at ``+1``:
+    ``P(u + n >= 1) = s/2 [G(m/s) - G((m - 2)/s)]`` with ``G(x) = x Phi(x) + phi(x)``, and
+    symmetrically at ``-1``. Computed in float64.
+
+    :param actions: ``[N, d]``
+    :param noise_mean: ``[N, d]``
+    :param noise_std: ``[N, d]``
+    :return: ``[N]`` (float64)
+    """
+    a, m, s = (t.to(th.float64) for t in (actions, noise_mean, noise_std))
+    x = a - m
+    interior = 0.5 * (th.special.ndtr((1.0 - x) / s) - th.special.ndtr((-1.0 - x) / s))
+    upper = 0.5 * s * (_integrated_ndtr(m / s) - _integrated_ndtr((m - 2.0) / s))
+    lower = 0.5 * s * (_integrated_ndtr(-m / s) - _integrated_ndtr((-2.0 - m) / s))
+    prob = th.where(a >= 1.0, upper, th.where(a <= -1.0, lower, interior))
+    return th.log(th.clamp(prob, min=0.0)).sum(dim=-1)
+
+
+def uniform_log_prob(n: int, action_dim: int) -> np.ndarray:
+    """``-d log 2``: the density of SB3's uniform warm-up draw on ``[-1, 1]^d``."""
+    return np.full(n, -action_dim * _LOG_2, dtype=np.float32)
+
+
+def noise_gaussian(action_noise: ActionNoise, n_envs: int, action_dim: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """
+    Mean and standard deviation ``[n_envs, d]`` of the next draw of ``action_noise``.
+
+    Must be called *before* the noise is drawn: for Ornstein-Uhlenbeck the next value
+    is Gaussian given the current state. ``None`` for noise types without a known
+    Gaussian form.
+    """
+    if isinstance(action_noise, VectorizedActionNoise):
+        parts = [noise_gaussian(noise, 1, action_dim) for noise in action_noise.noises]
+        if any(part is None for part in parts):
+            return None
+        means = np.concatenate([part[0] for part in parts])  # type: ignore[index]
+        stds = np.concatenate([part[1] for part in parts])  # type: ignore[index]
+        return means, stds
+    if isinstance(action_noise, NormalActionNoise):
+        mean, std = action_noise._mu, action_noise._sigma
+    elif isinstance(action_noise, OrnsteinUhlenbeckActionNoise):
+        prev = action_noise.noise_prev
+        mean = prev + action_noise._theta * (action_noise._mu - prev) * action_noise._dt
+        std = action_noise._sigma * np.sqrt(action_noise._dt)
+    else:
+        return None
+    mean = np.broadcast_to(np.asarray(mean, dtype=np.float64), (n_envs, action_dim))
+    std = np.broadcast_to(np.asarray(std, dtype=np.float64), (n_envs, action_dim))
+    return mean.copy(), std.copy()
+
+
+def is_gaussian_noise(action_noise: ActionNoise | None) -> bool:
+    """Whether the density of ``action_noise`` is known: none, or Gaussian / Ornstein-Uhlenbeck with positive sigma."""
+    if action_noise is None:
+        return True
+    if isinstance(action_noise, VectorizedActionNoise):
+        return all(is_gaussian_noise(noise) for noise in action_noise.noises)
+    if not isinstance(action_noise, (NormalActionNoise, OrnsteinUhlenbeckActionNoise)):
+        return False
+    return bool(np.all(np.asarray(action_noise._sigma) > 0))

@@ -1,0 +1,62 @@
+"""Optuna samplers and ``--trial-id`` converters of sb3_t4's zoo algorithms: the zoo's own, plus the trace parameters."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+from sb3_t4.operators import DISAGREEMENTS, operator_class, operator_options
+from sb3_t4.zoo.algorithms import ZOO_ALGOS
+
+__all__ = ["CAP_LENGTH_RANGE", "LAMBDA_RANGE", "convert_params", "named", "sample_params", "sample_trace_params"]
+
+#: Search space of the trace parameters: ``cap_length`` (int, inclusive bounds) and ``lambda_`` (float).
+CAP_LENGTH_RANGE = (2, 10)
+LAMBDA_RANGE = (0.0, 1.0)
+
+
+def sample_trace_params(trial: Any, operator: str) -> dict[str, Any]:
+    """
+    The trace parameters of ``operator`` drawn from an Optuna trial, under their constructor names
+    (so the zoo's converter passes them through unchanged): ``cap_length`` always, ``lambda_`` for
+    the operators whose targets depend on it (``uses_lambda``), ``disagreement`` for those that take it (T4).
+    """
+    params: dict[str, Any] = {"cap_length": trial.suggest_int("cap_length", *CAP_LENGTH_RANGE)}
+    if operator_class(operator).uses_lambda:
+        params["lambda_"] = trial.suggest_float("lambda_", *LAMBDA_RANGE)
+    options = operator_options(operator)
+    if options is not None and "disagreement" in options:
+        params["disagreement"] = trial.suggest_categorical("disagreement", list(DISAGREEMENTS))
+    return params
+
+
+def sample_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict, *, algo: str) -> dict[str, Any]:
+    """
+    Sampler for a zoo algorithm of sb3_t4: the backbone's parameters exactly as the zoo samples them
+    (``HYPERPARAMS_SAMPLER["sac"]``, ``["td3"]``, ``["dqn"]`` or ``["qrdqn"]``), plus :func:`sample_trace_params`.
+    """
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
+
+    zoo_algo = ZOO_ALGOS[algo]
+    hyperparams = HYPERPARAMS_SAMPLER[zoo_algo.backbone](trial, n_actions, n_envs, additional_args)
+    hyperparams.update(sample_trace_params(trial, zoo_algo.operator))
+    return hyperparams
+
+
+def convert_params(sampled_params: dict[str, Any], *, algo: str) -> dict[str, Any]:
+    """
+    Converter for ``--trial-id``: a trial's stored parameters to hyperparameters, by the backbone's
+    zoo converter (``cap_length``, ``lambda_`` and ``disagreement`` are stored as such and pass through).
+    """
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER
+
+    return HYPERPARAMS_CONVERTER[ZOO_ALGOS[algo].backbone](dict(sampled_params))
+
+
+def named(function: Callable[..., dict[str, Any]], algo: str, kind: str) -> Callable[..., dict[str, Any]]:
+    """``function`` with ``algo=algo`` bound, named ``<kind>_<algo>_params`` (the zoo prints the names)."""
+    bound = functools.partial(function, algo=algo)
+    functools.update_wrapper(bound, function)
+    bound.__name__ = bound.__qualname__ = f"{kind}_{algo}_params"  # type: ignore[attr-defined]
+    return bound
