@@ -53,14 +53,29 @@ import sb3_t4
 from sb3_t4 import SACMultiStep, TD3MultiStep
 
 OPERATOR_NAMES = ("one_step", "nstep", "pql", "retrace", "t4")
-#: Goals of the issue: maximum ratio (time per step / SB3 backbone's) by operator and batch size.
-GOALS: dict[str, dict[int, float]] = {
-    "nstep": {100: 1.1, 256: 1.1},
-    "pql": {100: 1.6, 256: 1.9},
-    "retrace": {100: 1.6, 256: 1.9},
-    "t4": {100: 1.6, 256: 1.9},
-    "t4_coupling": {100: 1.6, 256: 1.9},
+#: Goals: maximum ratio (time per env step / SB3 backbone's with the same fused Adam), by backbone, row and batch size.
+GOALS: dict[str, dict[str, dict[int, float]]] = {
+    "sac": {
+        "one_step": {100: 1.03, 256: 1.03},
+        "nstep": {100: 1.05, 256: 1.05},
+        "pql": {100: 1.3, 256: 1.7},
+        "retrace": {100: 1.45, 256: 1.7},
+        "t4": {100: 1.45, 256: 1.7},
+        "t4_coupling": {100: 1.45, 256: 1.7},
+    },
+    "td3": {
+        "one_step": {100: 1.03, 256: 1.03},
+        "nstep": {100: 1.05, 256: 1.05},
+        "retrace": {100: 1.6, 256: 1.9},
+        "t4": {100: 1.6, 256: 1.9},
+        "t4_coupling": {100: 1.6, 256: 1.9},
+    },
 }
+#: Goals for the default against default ratio (our class with its defaults / SB3's class with its defaults), batch 100.
+DEFAULT_GOALS = {"sac": {"t4": 1.15}, "td3": {"t4": 1.35}}
+#: Goal for the non-train time per env step (acting, log beta, storing): at most this many ms above SB3's.
+NON_TRAIN_GOAL_MS = 0.1
+FUSED = dict(optimizer_kwargs=dict(fused=True))
 TRACE_KEYS = ("train/trace_length", "train/trace_coef", "train/disagreement")
 
 
@@ -82,7 +97,7 @@ class CaptureLogger(Logger):
 class Config:
     algo: str  # "sac" or "td3"
     name: str  # row label, e.g. "SB3 SAC", "SACMultiStep t4"
-    key: str  # "base", "sb3_nstep5", or the operator name ("t4_coupling" for the coupling proxy)
+    key: str  # "base" (SB3, fused Adam), "base_default" (SB3, its default Adam), "sb3_nstep5", or the operator name
     batch_size: int
     model: BaseAlgorithm | None = None
     logger: CaptureLogger | None = None
@@ -91,6 +106,8 @@ class Config:
     # the SB3 backbone's time per step in the same round: mean of the two runs that bracket it
     learn_ref: list[float] = field(default_factory=list)
     train_ref: list[float] = field(default_factory=list)
+    # SB3's backbone with its default Adam in the same round (default against default)
+    default_ref: list[float] = field(default_factory=list)
 
 
 def make_model(algo: str, key: str, env_id: str, batch_size: int, args: argparse.Namespace) -> BaseAlgorithm:
@@ -110,10 +127,13 @@ def make_model(algo: str, key: str, env_id: str, batch_size: int, args: argparse
         n_actions = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         common["action_noise"] = NormalActionNoise(np.zeros(n_actions), args.td3_noise * np.ones(n_actions))
     backbone, multistep = (SAC, SACMultiStep) if algo == "sac" else (TD3, TD3MultiStep)
-    if key == "base":
+    if key == "base_default":
         return backbone("MlpPolicy", env, **common)
+    fused = dict(common, policy_kwargs=dict(common["policy_kwargs"], **FUSED))
+    if key == "base":
+        return backbone("MlpPolicy", env, **fused)
     if key == "sb3_nstep5":
-        return backbone("MlpPolicy", env, n_steps=args.cap_length, **common)
+        return backbone("MlpPolicy", env, n_steps=args.cap_length, **fused)
     operator, disagreement = ("t4", "coupling") if key == "t4_coupling" else (key, "paper")
     return multistep(
         "MlpPolicy",
@@ -131,8 +151,9 @@ def build_configs(args: argparse.Namespace) -> list[Config]:
     for algo in args.algos:
         label = "SAC" if algo == "sac" else "TD3"
         keys = [
-            ("base", f"SB3 {label}"),
-            ("sb3_nstep5", f"SB3 {label} n_steps={args.cap_length}"),
+            ("base", f"SB3 {label} (fused Adam)"),
+            ("base_default", f"SB3 {label} (default Adam)"),
+            ("sb3_nstep5", f"SB3 {label} n_steps={args.cap_length} (fused Adam)"),
             *[(op, f"{label}MultiStep {op}") for op in OPERATOR_NAMES],
             ("t4_coupling", f"{label}MultiStep t4 (coupling)"),
         ]
@@ -159,7 +180,10 @@ def paired_ratio(values: list[float], reference: list[float]) -> tuple[float, fl
     """Median and quartiles over rounds of variant / reference, both measured in the same round."""
     if not reference:  # the backbone itself
         return 1.0, 1.0, 1.0
-    ratios = np.asarray(values) / np.asarray(reference)
+    times = np.asarray(values)
+    if len(times) == 2 * len(reference):  # the bracketing backbone runs twice a round: its mean per round
+        times = times.reshape(-1, 2).mean(axis=1)
+    ratios = times / np.asarray(reference)
     q25, median, q75 = np.percentile(ratios, [25, 50, 75])
     return float(median), float(q25), float(q75)
 
@@ -362,7 +386,12 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         trace = {k: (float(np.mean(v)) if v else None) for k, v in logger.captured.items()}
         learn_ratio, learn_q25, learn_q75 = paired_ratio(config.learn_s_per_step, config.learn_ref)
         train_ratio, train_q25, train_q75 = paired_ratio(config.train_s_per_step, config.train_ref)
-        goal = GOALS.get(config.key, {}).get(config.batch_size)
+        goal = GOALS[config.algo].get(config.key, {}).get(config.batch_size)
+        default_ratio, default_q25, default_q75 = paired_ratio(config.learn_s_per_step, config.default_ref)
+        default_goal = DEFAULT_GOALS[config.algo].get(config.key) if config.batch_size == 100 else None
+        base = next(c for c in configs if c.algo == config.algo and c.batch_size == config.batch_size and c.key == "base")
+        non_train = float(np.median(config.learn_s_per_step)) - float(np.median(config.train_s_per_step))
+        base_non_train = float(np.median(base.learn_s_per_step)) - float(np.median(base.train_s_per_step))
         rows.append(
             dict(
                 algo=config.algo,
@@ -377,11 +406,19 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
                 ratio_grad_step_time=train_ratio,
                 ratio_grad_step_time_q25=train_q25,
                 ratio_grad_step_time_q75=train_q75,
-                non_train_ms_per_env_step=1000
-                * (float(np.median(config.learn_s_per_step)) - float(np.median(config.train_s_per_step))),
+                non_train_ms_per_env_step=1000 * non_train,
+                non_train_ms_over_sb3=1000 * (non_train - base_non_train),
+                non_train_goal_met=None
+                if not config.key.startswith(OPERATOR_NAMES)
+                else 1000 * (non_train - base_non_train) <= NON_TRAIN_GOAL_MS,
                 goal=goal,
                 goal_met_env_steps=None if goal is None else learn_ratio <= goal,
                 goal_met_grad_steps=None if goal is None else train_ratio <= goal,
+                ratio_default_vs_default=default_ratio,
+                ratio_default_vs_default_q25=default_q25,
+                ratio_default_vs_default_q75=default_q75,
+                default_goal=default_goal,
+                default_goal_met=None if default_goal is None else default_ratio <= default_goal,
                 trace_length=trace["train/trace_length"],
                 trace_coef=trace["train/trace_coef"],
                 disagreement=trace["train/disagreement"],
@@ -425,10 +462,17 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         "order, and the backbone again last; each ratio is the row's time per step over the mean of the two bracketing "
         "backbone runs of the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
         "(quartiles of the within-round ratios in brackets)",
-        "- ratio = time per step of the row / time per step of SB3 SAC (or TD3) at the same batch size "
-        "(a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s)",
-        "- goals (issue): nstep <= 1.1 at both sizes; pql, retrace, t4 <= 1.6 at batch 100 and <= 1.9 at batch 256 "
-        '(t4 coupling held to t4\'s goal); "goal met" is given for the env-steps ratio and for the gradient-step ratio',
+        "- optimizers: every SB3 row named *fused Adam* gets `optimizer_kwargs=dict(fused=True)` through "
+        "`policy_kwargs`; the multi-step rows use their default, which is the same fused Adam (torch's fused "
+        "implementation of the same update); *SB3 (default Adam)* is SB3 as a user gets it (torch's default Adam)",
+        "- ratio (same optimizer) = time per step of the row / time per step of SB3 SAC (or TD3) with the fused Adam at "
+        "the same batch size (a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s); ratio (default vs "
+        "default) = time per env step of the row / SB3's class with its own defaults in the same round",
+        "- goals: one_step <= 1.03 and nstep <= 1.05 (SAC and TD3, both sizes); SAC pql <= 1.3, retrace and t4 <= 1.45 "
+        "at batch 100 and <= 1.7 at 256; TD3 retrace and t4 <= 1.6 at batch 100 and <= 1.9 at 256 (t4 coupling held "
+        "to t4's goal; no goal for TD3 pql); default against default at batch 100: SACMultiStep t4 <= 1.15, "
+        'TD3MultiStep t4 <= 1.35; non-train time per env step at most 0.1 ms above SB3\'s (fused) row. "goal met" is '
+        "given for the env-steps ratio and for the gradient-step ratio",
         "- non-train ms/env step: median learn time per env step minus median train time per gradient step (acting, "
         "env stepping, storing, logging); a difference of medians, so noisy (it can even come out negative)",
         "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
@@ -443,17 +487,20 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
             md.append("")
             md.append(
                 "| configuration | env steps/s | ratio (env step time) | train ms/grad step | ratio (grad step time) | "
-                "non-train ms/env step | goal | goal met (env steps) | goal met (grad steps) | trace length | trace coef | p |"
+                "goal | goal met (env steps) | goal met (grad steps) | default vs default | goal | goal met | "
+                "non-train ms/env step | over SB3 (ms) | goal met | trace length | trace coef | p |"
             )
-            md.append("|---|---:|---:|---:|---:|---:|---:|:---:|:---:|---:|---:|---:|")
+            md.append("|---|---:|---:|---:|---:|---:|:---:|:---:|---:|---:|:---:|---:|---:|:---:|---:|---:|---:|")
             for r in group:
                 md.append(
                     f"| {r['config']} | {r['env_steps_per_s']:.1f} | {r['ratio_env_step_time']:.2f} "
                     f"({r['ratio_env_step_time_q25']:.2f}-{r['ratio_env_step_time_q75']:.2f}) | "
                     f"{r['train_ms_per_grad_step']:.2f} | {r['ratio_grad_step_time']:.2f} "
                     f"({r['ratio_grad_step_time_q25']:.2f}-{r['ratio_grad_step_time_q75']:.2f}) | "
-                    f"{r['non_train_ms_per_env_step']:.2f} | {fmt(r['goal'], '.1f')} | {yes_no(r['goal_met_env_steps'])} | "
-                    f"{yes_no(r['goal_met_grad_steps'])} | {fmt(r['trace_length'])} | {fmt(r['trace_coef'])} | "
+                    f"{fmt(r['goal'])} | {yes_no(r['goal_met_env_steps'])} | {yes_no(r['goal_met_grad_steps'])} | "
+                    f"{r['ratio_default_vs_default']:.2f} | {fmt(r['default_goal'])} | {yes_no(r['default_goal_met'])} | "
+                    f"{r['non_train_ms_per_env_step']:.2f} | {r['non_train_ms_over_sb3']:+.2f} | "
+                    f"{yes_no(r['non_train_goal_met'])} | {fmt(r['trace_length'])} | {fmt(r['trace_coef'])} | "
                     f"{fmt(r['disagreement'])} |"
                 )
             md.append("")
@@ -512,9 +559,12 @@ def main(argv: list[str] | None = None) -> None:
             for config in [base, *others, base]:
                 timed_round(config, args)
             learn_ref, train_ref = float(np.mean(base.learn_s_per_step[-2:])), float(np.mean(base.train_s_per_step[-2:]))
+            default = next(c for c in group if c.key == "base_default")
             for config in others:
                 config.learn_ref.append(learn_ref)
                 config.train_ref.append(train_ref)
+            for config in group:
+                config.default_ref.append(default.learn_s_per_step[-1])
             ordered = sorted(others, key=lambda c: c.key)
             summary = ", ".join(f"{c.key} {c.learn_s_per_step[-1] / learn_ref:.2f}" for c in ordered)
             print(f"round {round_} {algo} B={batch_size} ({time.perf_counter() - started:.0f} s): {summary}", flush=True)

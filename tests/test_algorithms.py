@@ -132,7 +132,9 @@ def _filled(algo, **kwargs):
 def test_training_step_equals_sb3(ours_algo, theirs_algo, operator, n_steps):
     """One gradient step from the same weights, data and RNG state gives the same networks as SB3."""
     extra = {"policy_delay": 1} if ours_algo is TD3MultiStep else {}
-    ours = _filled(ours_algo, operator=operator, cap_length=max(n_steps, 1), **extra)
+    # SB3's default Adam on both sides (ours defaults to torch's fused Adam: the same update, other rounding)
+    plain = dict(TINY, optimizer_kwargs=dict(fused=False))
+    ours = _filled(ours_algo, operator=operator, cap_length=max(n_steps, 1), policy_kwargs=plain, **extra)
     theirs = theirs_algo(
         "MlpPolicy",
         "Pendulum-v1",
@@ -150,6 +152,34 @@ def test_training_step_equals_sb3(ours_algo, theirs_algo, operator, n_steps):
         model.train(gradient_steps=2, batch_size=64)
     for p_ours, p_theirs in zip(parameters(ours), parameters(theirs), strict=True):
         th.testing.assert_close(p_ours, p_theirs, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep])
+def test_fused_adam_default_gives_the_plain_adam_weights(algo):
+    """The default optimizer is torch's fused Adam where supported; its updates equal the plain Adam's to rounding."""
+    fused = _filled(algo, operator="retrace")
+    plain = _filled(algo, operator="retrace", policy_kwargs=dict(TINY, optimizer_kwargs=dict(fused=False)))
+    assert fused.critic.optimizer.defaults["fused"] is True and not plain.critic.optimizer.defaults["fused"]
+    assert "optimizer_kwargs" not in fused.policy_kwargs  # the user's policy_kwargs are saved unchanged
+    plain.policy.load_state_dict(fused.policy.state_dict())
+    plain.replay_buffer = fused.replay_buffer
+    for model in (fused, plain):
+        silent(model)
+        np.random.seed(3)
+        th.manual_seed(3)
+        model.train(gradient_steps=5, batch_size=32)
+    moved = False
+    for p_fused, p_plain, p_start in zip(parameters(fused), parameters(plain), parameters(_filled(algo)), strict=True):
+        th.testing.assert_close(p_fused, p_plain, rtol=1e-4, atol=1e-6)
+        moved = moved or not th.allclose(p_fused, p_start)
+    assert moved
+
+
+def test_explicit_optimizer_settings_win_over_the_fused_default():
+    custom = tiny(SACMultiStep, policy_kwargs=dict(TINY, optimizer_kwargs=dict(eps=1e-5)))
+    assert custom.actor.optimizer.defaults["eps"] == 1e-5 and not custom.actor.optimizer.defaults["fused"]
+    other = tiny(SACMultiStep, policy_kwargs=dict(TINY, optimizer_class=th.optim.RMSprop))
+    assert isinstance(other.critic.optimizer, th.optim.RMSprop)
 
 
 def test_sac_nstep_target_equals_nstep_replay_buffer():

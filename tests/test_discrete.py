@@ -113,7 +113,9 @@ def test_qrdqn_quantiles_share_the_truncation_point():
 def test_training_step_equals_sb3(ours_algo, theirs_algo, operator, n_steps):
     kwargs = dict(buffer_size=1_000, batch_size=16, seed=0, learning_starts=10_000)
     kwargs["policy_kwargs"] = dict(net_arch=[16], n_quantiles=7) if ours_algo is QRDQNMultiStep else dict(net_arch=[16])
-    ours = ours_algo("MlpPolicy", "CartPole-v1", operator=operator, cap_length=n_steps, **kwargs)
+    # SB3's default Adam on both sides (ours defaults to torch's fused Adam: the same update, other rounding)
+    plain = dict(kwargs["policy_kwargs"], optimizer_kwargs=dict(fused=False))
+    ours = ours_algo("MlpPolicy", "CartPole-v1", operator=operator, cap_length=n_steps, **dict(kwargs, policy_kwargs=plain))
     ours.learn(400)  # several episodes, no update
     theirs = theirs_algo("MlpPolicy", "CartPole-v1", n_steps=n_steps, **kwargs)
     same_start(ours, theirs)

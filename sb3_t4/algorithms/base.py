@@ -9,15 +9,20 @@ the discrete one (epsilon-greedy densities, greedy targets) :mod:`sb3_t4.algorit
 from __future__ import annotations
 
 import pathlib
+import random
 from abc import abstractmethod
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.buffers import ReplayBuffer
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_t4.buffers import SequenceReplayBuffer, SequenceSamples
+from sb3_t4.buffers import SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import (
     TraceOperator,
     TraceResult,
@@ -29,7 +34,11 @@ from sb3_t4.operators import (
     operator_class,
 )
 
-__all__ = ["MultiStepMixin", "scatter_rows", "successor_to_step"]
+__all__ = ["MultiStepMixin", "fused_adam_supported", "random_state", "scatter_rows", "set_random_state", "successor_to_step"]
+
+_Self = TypeVar("_Self", bound="MultiStepMixin")
+
+_SelfLoaded = TypeVar("_SelfLoaded", bound="MultiStepMixin")
 
 if TYPE_CHECKING:
     # The mixin is always combined with an SB3 off-policy algorithm, whose attributes and methods it uses
@@ -58,6 +67,8 @@ class MultiStepMixin(_Host):
     disagreement: str
     trace_operator: TraceOperator
     replay_buffer: SequenceReplayBuffer | None
+    #: default ``tb_log_name`` of :meth:`learn`
+    _default_tb_log_name: ClassVar[str] = "MultiStep"
 
     def _init_multistep(
         self,
@@ -92,9 +103,19 @@ class MultiStepMixin(_Host):
                 f"use operator='nstep' with cap_length={n_steps} instead"
             )
         if replay_buffer_class is None:
-            replay_buffer_class = SequenceReplayBuffer
+            replay_buffer_class = SequenceReplayBuffer  # SequenceDictReplayBuffer for Dict spaces, see _setup_model
+        elif isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, HerReplayBuffer):
+            raise ValueError(
+                "HerReplayBuffer is not supported: its goal relabelling rewrites the goal of single transitions, while "
+                "the trace operators read segments of stored episodes and their behaviour log-probabilities under the "
+                "goal they were collected with; leave replay_buffer_class unset (Dict observation spaces then get a "
+                "SequenceDictReplayBuffer, without relabelling)"
+            )
         elif not (isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, SequenceReplayBuffer)):
-            raise ValueError(f"replay_buffer_class must be SequenceReplayBuffer or a subclass, got {replay_buffer_class!r}")
+            raise ValueError(
+                "replay_buffer_class must be SequenceReplayBuffer, SequenceDictReplayBuffer or a subclass, "
+                f"got {replay_buffer_class!r}"
+            )
         kwargs = dict(replay_buffer_kwargs or {})
         if kwargs.get("segment_length", cap_length) != cap_length:
             raise ValueError(
@@ -108,8 +129,43 @@ class MultiStepMixin(_Host):
         self.disagreement = disagreement
         return replay_buffer_class, kwargs
 
+    def _backbone_kwargs(self, arguments: dict[str, Any]) -> dict[str, Any]:
+        """
+        The keyword arguments of the backbone's ``__init__``, from the ``locals()`` of a multi-step class's own
+        ``__init__`` (whose signature repeats the backbone's, plus the trace arguments): the trace arguments are
+        validated and kept (:meth:`_init_multistep`), the buffer becomes a :class:`SequenceReplayBuffer`, SB3's
+        ``n_steps`` is 1 and the model is set up by the caller.
+        """
+        kwargs = {key: value for key, value in arguments.items() if key not in ("self", "__class__")}
+        trace = {key: kwargs.pop(key) for key in ("operator", "cap_length", "lambda_", "disagreement")}
+        kwargs["replay_buffer_class"], kwargs["replay_buffer_kwargs"] = self._init_multistep(
+            **trace,
+            gamma=kwargs["gamma"],
+            buffer_size=kwargs["buffer_size"],
+            n_steps=kwargs["n_steps"],
+            replay_buffer_class=kwargs["replay_buffer_class"],
+            replay_buffer_kwargs=kwargs["replay_buffer_kwargs"],
+        )
+        kwargs.update(n_steps=1, _init_setup_model=False)
+        return kwargs
+
     def _setup_model(self) -> None:
-        super()._setup_model()
+        if isinstance(self.observation_space, spaces.Dict) and self.replay_buffer_class is SequenceReplayBuffer:
+            # The observation space is known only now (SB3's __init__ wraps the env)
+            self.replay_buffer_class = SequenceDictReplayBuffer
+        if self.replay_buffer is None and self.buffer_size == 1:
+            # SB3's idiom for a model loaded for inference (``load(path, buffer_size=1)``, as RL Zoo's enjoy does):
+            # the smallest buffer that holds a segment (construction refuses cap_length >= buffer_size)
+            self.buffer_size = self.n_envs * (self.cap_length + 1)
+        explicit = self.policy_kwargs
+        if "optimizer_class" not in explicit and "optimizer_kwargs" not in explicit and fused_adam_supported(self.device):
+            # torch's fused Adam: the same update as the default Adam, computed in a few kernels instead of a loop
+            # over parameters. Only the policy built now gets it: the saved policy_kwargs stay the user's.
+            self.policy_kwargs = {**explicit, "optimizer_kwargs": {"fused": True}}
+        try:
+            super()._setup_model()
+        finally:
+            self.policy_kwargs = explicit
         self._build_operator()
 
     def _build_operator(self) -> None:
@@ -117,6 +173,54 @@ class MultiStepMixin(_Host):
             self.operator, self.gamma, self.lambda_, strict=False, disagreement=self.disagreement
         )
         self._reset_trace_stats()
+
+    def learn(
+        self: _Self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> _Self:
+        """As the backbone's ``learn``; TensorBoard runs are named after the multi-step class by default."""
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=self._default_tb_log_name if tb_log_name is None else tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        """
+        As SB3's, with two differences that keep the segments and a continued run right:
+
+        - when the environment is reset (a new run, or ``_last_obs`` discarded, as after ``load``), the newest stored
+          transition of every env is marked as the end of its episode (:meth:`SequenceReplayBuffer.end_streams`), so that
+          no segment runs from the old episode into the new one;
+        - when it is not (``learn(..., reset_num_timesteps=False)`` continuing the same episodes), the action noise keeps
+          its state (SB3 resets it at every ``learn``, which restarts an Ornstein-Uhlenbeck process mid-episode).
+        """
+        resets_env = reset_num_timesteps or self._last_obs is None
+        noise = self.action_noise
+        if not resets_env:
+            self.action_noise = None  # hide it from SB3's reset
+        try:
+            result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        finally:
+            self.action_noise = noise
+        if resets_env and isinstance(self.replay_buffer, SequenceReplayBuffer):
+            self.replay_buffer.end_streams()
+        return result
 
     # ------------------------------------------------------------------ collection
 
@@ -185,26 +289,36 @@ class MultiStepMixin(_Host):
         return v_rows, q_rows
 
     def _reset_trace_stats(self) -> None:
-        self._trace_stats = {"length": [], "coef_sum": 0.0, "coef_count": 0, "p_sum": 0.0, "p_count": 0}
+        # Running sums over the gradient steps of one train() call, kept as tensors (no device sync per step):
+        # [sum of lengths, segments, sum of traces, trace entries, sum of p, p entries]
+        self._trace_stats: th.Tensor | None = None
 
     def _accumulate_trace_stats(self, result: TraceResult, mask: th.Tensor) -> None:
-        later = later_valid(mask)
-        stats = self._trace_stats
-        stats["length"].append(result.lengths.float().mean().item())
-        stats["coef_sum"] += result.traces[later].sum().item()
-        stats["coef_count"] += int(later.sum().item())
-        if result.disagreement is not None:
-            stats["p_sum"] += result.disagreement[later].sum().item()
-            stats["p_count"] += int(later.sum().item())
+        later = later_valid(mask).to(result.traces.dtype)
+        n_later = later.sum()
+        p_sum = (result.disagreement * later).nansum() if result.disagreement is not None else th.zeros_like(n_later)
+        p_count = n_later if result.disagreement is not None else th.zeros_like(n_later)
+        stats = th.stack(
+            [
+                result.lengths.sum().to(n_later.dtype),
+                th.tensor(float(result.lengths.numel()), dtype=n_later.dtype, device=n_later.device),
+                (result.traces * later).sum(),
+                n_later,
+                p_sum,
+                p_count,
+            ]
+        )
+        self._trace_stats = stats if self._trace_stats is None else self._trace_stats + stats
 
     def _record_trace_stats(self) -> None:
-        stats = self._trace_stats
-        if stats["length"]:
-            self.logger.record("train/trace_length", float(np.mean(stats["length"])))
-        if stats["coef_count"] > 0:
-            self.logger.record("train/trace_coef", stats["coef_sum"] / stats["coef_count"])
-        if stats["p_count"] > 0:
-            self.logger.record("train/disagreement", stats["p_sum"] / stats["p_count"])
+        if self._trace_stats is not None:
+            length_sum, segments, coef_sum, coef_count, p_sum, p_count = self._trace_stats.tolist()
+            if segments > 0:
+                self.logger.record("train/trace_length", length_sum / segments)
+            if coef_count > 0:
+                self.logger.record("train/trace_coef", coef_sum / coef_count)
+            if p_count > 0:
+                self.logger.record("train/disagreement", p_sum / p_count)
         self._reset_trace_stats()
 
     # ------------------------------------------------------------------ persistence
@@ -215,6 +329,11 @@ class MultiStepMixin(_Host):
         buffer = self.replay_buffer
         if not isinstance(buffer, SequenceReplayBuffer):
             raise ValueError(f"expected a SequenceReplayBuffer, loaded {type(buffer).__name__}")
+        if isinstance(buffer, DictReplayBuffer) != isinstance(self.observation_space, spaces.Dict):
+            raise ValueError(
+                f"the loaded {type(buffer).__name__} does not match the {type(self.observation_space).__name__} "
+                "observation space of the model"
+            )
         if buffer.segment_length != self.cap_length:
             raise ValueError(
                 f"the loaded buffer's segment_length ({buffer.segment_length}) differs from cap_length ({self.cap_length})"
@@ -222,6 +341,84 @@ class MultiStepMixin(_Host):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_last_log_prob"]
+
+    def save(
+        self,
+        path: str | pathlib.Path | Any,
+        exclude: list[str] | None = None,
+        include: list[str] | None = None,
+    ) -> None:
+        """
+        As SB3's ``save``, plus the random states the run depends on (:func:`random_state`): those of Python,
+        NumPy and PyTorch (T4's draws, SAC's samples, TD3's smoothing, the buffer's sampling) and of the action space
+        (warm-up and epsilon-greedy draws), restored by :meth:`load` for a model with the same ``seed``.
+        """
+        self._rng_state = random_state(self)
+        try:
+            super().save(path, exclude=exclude, include=include)
+        finally:
+            del self._rng_state
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[_SelfLoaded],
+        path: str | pathlib.Path | Any,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> _SelfLoaded:
+        """
+        As SB3's ``load``. SB3 then reseeds the global random generators with the model's ``seed``; when the model
+        was saved with the same ``seed``, they are put back to their state at :meth:`save` instead, so that
+        ``learn(..., reset_num_timesteps=False)`` draws the numbers the saved run would have drawn next (the
+        environment's own state is not saved: see the README's "Resuming training").
+        """
+        model = super().load(  # type: ignore[misc]
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        state = model.__dict__.pop("_rng_state", None)
+        if state is not None and model.seed is not None and state.get("seed") == model.seed:
+            set_random_state(model, state)
+        return model
+
+
+def random_state(model: MultiStepMixin) -> dict[str, Any]:
+    """
+    The random states a run draws from: Python's, NumPy's global, PyTorch's (CPU, and every CUDA device once CUDA is
+    initialised) and the model's action space's, with the model's ``seed``.
+    """
+    cuda = None
+    if th.cuda.is_available() and th.cuda.is_initialized():
+        cuda = [state.numpy() for state in th.cuda.get_rng_state_all()]
+    return {
+        "seed": model.seed,
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": th.get_rng_state().numpy(),
+        "cuda": cuda,
+        "action_space": model.action_space.np_random.bit_generator.state,
+    }
+
+
+def set_random_state(model: MultiStepMixin, state: dict[str, Any]) -> None:
+    """Put back the states of :func:`random_state` (the CUDA ones only on a machine with as many CUDA devices)."""
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    np.random.set_state(state["numpy"])
+    th.set_rng_state(th.from_numpy(np.array(state["torch"], dtype=np.uint8)))
+    cuda = state["cuda"]
+    if cuda is not None and th.cuda.is_available() and len(cuda) == th.cuda.device_count():
+        th.cuda.set_rng_state_all([th.from_numpy(np.array(part, dtype=np.uint8)) for part in cuda])
+    model.action_space.np_random.bit_generator.state = state["action_space"]
 
 
 def scatter_rows(rows: th.Tensor, values: th.Tensor) -> th.Tensor:
@@ -241,3 +438,14 @@ def successor_to_step(mask: th.Tensor, successor_values: th.Tensor) -> th.Tensor
     out = th.full_like(shifted, float("nan"))
     out[:, 1:] = shifted[:, :-1]
     return out
+
+
+def fused_adam_supported(device: th.device | str) -> bool:
+    """Whether the installed torch has a fused Adam for float32 parameters on ``device`` (CPU from torch 2.4, CUDA)."""
+    try:
+        parameter = th.nn.Parameter(th.zeros(1, device=device))
+        parameter.grad = th.zeros_like(parameter)
+        th.optim.Adam([parameter], fused=True).step()
+    except (RuntimeError, TypeError, ValueError):
+        return False
+    return True

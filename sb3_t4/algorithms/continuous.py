@@ -24,33 +24,56 @@ class ContinuousMultiStepMixin(MultiStepMixin):
     :class:`~sb3_t4.algorithms.base.MultiStepMixin` for Box actions (SAC, TD3).
 
     ``log beta`` of a buffer action: SB3's uniform warm-up draw on ``[-1, 1]^d`` (convolved with the
-    action noise, if any), then the backbone's :meth:`_policy_log_prob`.
+    action noise, if any), then the density of the backbone's action selection (:meth:`_act_with_log_prob`), computed
+    in the pass that selects the action.
     """
 
     def _sample_with_log_prob(
         self, learning_starts: int, action_noise: ActionNoise | None, n_envs: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        warmup = self._in_warmup(learning_starts)
+        """
+        SB3's action selection with ``log beta`` of the buffer action from the same actor pass; operators that never
+        read ``log beta`` get NaN and SB3's own ``_sample_action``, at no extra cost.
+        """
         action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        if not self.trace_operator.reads_behaviour:
+            action, buffer_action = self._host_sample_action(learning_starts, action_noise, n_envs)
+            return action, buffer_action, np.full(n_envs, np.nan, dtype=np.float32)
         # Read the noise's distribution before it is drawn (Ornstein-Uhlenbeck steps when called)
         noise = None if action_noise is None else noise_gaussian(action_noise, n_envs, action_dim)
+        if not self._in_warmup(learning_starts):
+            buffer_action, log_prob = self._act_with_log_prob(action_noise, noise)
+            return self.policy.unscale_action(buffer_action), buffer_action, log_prob
         action, buffer_action = self._host_sample_action(learning_starts, action_noise, n_envs)
+        if action_noise is None:
+            return action, buffer_action, uniform_log_prob(n_envs, action_dim)
+        if noise is None:
+            return action, buffer_action, np.full(n_envs, np.nan, dtype=np.float32)
         actions = th.as_tensor(np.asarray(buffer_action, dtype=np.float64).reshape(n_envs, action_dim))
-        if not warmup:
-            log_prob = self._policy_log_prob(actions, action_noise, noise)
-        elif action_noise is None:
-            log_prob = uniform_log_prob(n_envs, action_dim)
-        elif noise is None:
-            log_prob = np.full(n_envs, np.nan, dtype=np.float32)
-        else:
-            log_prob = uniform_plus_noise_log_prob(actions, th.as_tensor(noise[0]), th.as_tensor(noise[1])).numpy()
+        log_prob = uniform_plus_noise_log_prob(actions, th.as_tensor(noise[0]), th.as_tensor(noise[1])).numpy()
         return action, buffer_action, log_prob
 
+    def _scaled_policy_action(self, actions: th.Tensor, action_noise: ActionNoise | None) -> np.ndarray:
+        """
+        The buffer action (scaled to ``[-1, 1]``) that SB3's ``_sample_action`` makes of the actor's ``actions``: the
+        same numpy round trip through the env's bounds as ``predict`` then ``scale_action``, plus the action noise.
+        """
+        unscaled = self.policy.unscale_action(actions.cpu().numpy().reshape((-1, *self.action_space.shape)))  # type: ignore[misc]
+        scaled = self.policy.scale_action(unscaled)
+        if action_noise is not None:
+            scaled = np.clip(scaled + action_noise(), -1, 1)
+        return scaled
+
     @abstractmethod
-    def _policy_log_prob(
-        self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
-    ) -> np.ndarray:
-        """``log beta(a | s)`` ``[n_envs]`` of the stored actions ``[n_envs, d]`` after warm-up (NaN where unknown)."""
+    def _act_with_log_prob(
+        self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        One actor pass at the current observation: the buffer action ``[n_envs, d]`` drawn as SB3's ``_sample_action``
+        draws it after warm-up (the same random numbers) and its ``log beta`` ``[n_envs]`` (NaN where unknown).
+
+        :param noise: mean and std ``[n_envs, d]`` of the action noise's next draw (``None`` without noise)
+        """
 
     def _target_critic_rows(
         self,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -10,7 +10,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SACPolicy
 from torch.nn import functional as F
@@ -21,8 +21,6 @@ from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
 
 __all__ = ["SACMultiStep"]
-
-SelfSACMultiStep = TypeVar("SelfSACMultiStep", bound="SACMultiStep")
 
 
 class SACMultiStep(ContinuousMultiStepMixin, SAC):
@@ -62,6 +60,7 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: SACPolicy
+    _default_tb_log_name = "SACMultiStep"
 
     def __init__(
         self,
@@ -98,9 +97,6 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         disagreement: str = "paper",
         _init_setup_model: bool = True,
     ):
-        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
-            operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
-        )
         if operator_class(operator).reads & {"log_mu", "log_pi"}:
             if use_sde:
                 raise ValueError(
@@ -112,50 +108,25 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
                     f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for SAC "
                     "with extra action noise (a squashed Gaussian convolved with the noise); use action_noise=None"
                 )
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            n_steps=1,
-            ent_coef=ent_coef,
-            target_update_interval=target_update_interval,
-            target_entropy=target_entropy,
-            use_sde=use_sde,
-            sde_sample_freq=sde_sample_freq,
-            use_sde_at_warmup=use_sde_at_warmup,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            _init_setup_model=False,
-        )
+        super().__init__(**self._backbone_kwargs(locals()))
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ collection
 
-    def _policy_log_prob(
-        self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
-    ) -> np.ndarray:
-        if self.use_sde or action_noise is not None:
-            return np.full(actions.shape[0], np.nan, dtype=np.float32)
+    def _act_with_log_prob(
+        self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # As SAC.predict: the squashed Gaussian's sample; log beta is its density at the stored (float32) action
+        self.policy.set_training_mode(False)
         with th.no_grad():
-            mean, log_std, _ = self.actor.get_action_dist_params(self._observation_tensor())
-            dist = self.actor.action_dist.proba_distribution(mean, log_std)
-            return dist.log_prob(actions.to(mean.dtype)).cpu().numpy()
+            mean, log_std, kwargs = self.actor.get_action_dist_params(self._observation_tensor())
+            dist = self.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
+            buffer_action = self._scaled_policy_action(dist.get_actions(deterministic=False), action_noise)
+            if self.use_sde or action_noise is not None:  # unknown density (refused for the operators that read it)
+                return buffer_action, np.full(buffer_action.shape[0], np.nan, dtype=np.float32)
+            log_prob = dist.log_prob(th.as_tensor(buffer_action, dtype=mean.dtype, device=mean.device))
+        return buffer_action, log_prob.cpu().numpy()
 
     # ------------------------------------------------------------------ training
 
@@ -269,21 +240,3 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         if len(ent_coef_losses) > 0:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_trace_stats()
-
-    def learn(
-        self: SelfSACMultiStep,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "SACMultiStep",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfSACMultiStep:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -10,7 +10,7 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
@@ -22,8 +22,6 @@ from sb3_t4.densities import clipped_gaussian_log_prob
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
 
 __all__ = ["TD3MultiStep"]
-
-SelfTD3MultiStep = TypeVar("SelfTD3MultiStep", bound="TD3MultiStep")
 
 
 class TD3MultiStep(ContinuousMultiStepMixin, TD3):
@@ -68,6 +66,7 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: TD3Policy
+    _default_tb_log_name = "TD3MultiStep"
 
     def __init__(
         self,
@@ -101,58 +100,34 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         disagreement: str = "paper",
         _init_setup_model: bool = True,
     ):
-        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
-            operator, cap_length, lambda_, disagreement, gamma, buffer_size, n_steps, replay_buffer_class, replay_buffer_kwargs
-        )
         check_behaviour_noise(operator, action_noise)
         if "log_pi" in operator_class(operator).reads and not target_policy_noise > 0:
             raise ValueError(
                 f"operator {operator_class(operator).name!r} reads log pi, the density of the target actor with "
                 f"Gaussian smoothing of width target_policy_noise; it must be > 0, got {target_policy_noise}"
             )
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            n_steps=1,
-            policy_delay=policy_delay,
-            target_policy_noise=target_policy_noise,
-            target_noise_clip=target_noise_clip,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            _init_setup_model=False,
-        )
+        super().__init__(**self._backbone_kwargs(locals()))
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ collection
 
-    def _policy_log_prob(
-        self, actions: th.Tensor, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
-    ) -> np.ndarray:
-        if action_noise is None:
-            return np.full(actions.shape[0], np.inf, dtype=np.float32)
-        if noise is None:
-            return np.full(actions.shape[0], np.nan, dtype=np.float32)
+    def _act_with_log_prob(
+        self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # As TD3.predict plus SB3's noise: the actor's output, then clip(mu + noise, -1, 1)
+        self.policy.set_training_mode(False)
         with th.no_grad():
-            mean = self.actor(self._observation_tensor()).to(th.float64).cpu()
-        noise_mean, noise_std = th.as_tensor(noise[0]), th.as_tensor(noise[1])
-        return clipped_gaussian_log_prob(actions, mean + noise_mean, noise_std).numpy()
+            mean = self.actor(self._observation_tensor())
+        buffer_action = self._scaled_policy_action(mean, action_noise)
+        n_envs = buffer_action.shape[0]
+        if action_noise is None:  # deterministic behaviour: a Dirac, log_mu = +inf
+            return buffer_action, np.full(n_envs, np.inf, dtype=np.float32)
+        if noise is None:
+            return buffer_action, np.full(n_envs, np.nan, dtype=np.float32)
+        actions = th.as_tensor(np.asarray(buffer_action, dtype=np.float64))
+        centre = mean.to(th.float64).cpu() + th.as_tensor(noise[0])
+        return buffer_action, clipped_gaussian_log_prob(actions, centre, th.as_tensor(noise[1])).numpy()
 
     # ------------------------------------------------------------------ training
 
@@ -233,21 +208,3 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
             self.logger.record("train/actor_loss", np.mean(actor_losses))
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         self._record_trace_stats()
-
-    def learn(
-        self: SelfTD3MultiStep,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "TD3MultiStep",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfTD3MultiStep:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )

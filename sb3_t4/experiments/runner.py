@@ -14,6 +14,11 @@ Resuming: a run folder with ``done.json`` is skipped (if its recorded spec match
 or failed run) is deleted and the run restarts from scratch. Workers are plain subprocesses (``--n-jobs``), each with
 ``OMP_NUM_THREADS=1`` (and ``MKL_NUM_THREADS=1``): small MLPs run fastest on one thread, and several threads per
 process on a shared CPU slow training down by an order of magnitude.
+
+Where the runs execute is a backend (:mod:`sb3_t4.experiments.backends`): this machine's process pool (the default),
+Ray tasks or a Slurm job array. Every backend executes a run the same way (:func:`prepare_folder`, the zoo command of
+:meth:`RunSpec.command` with one thread, :func:`done_record` and :func:`write_done` on success; :func:`execute_run`
+does all of it where a remote worker runs it), so the folders and ``analyze`` cannot tell the backends apart.
 """
 
 from __future__ import annotations
@@ -27,14 +32,30 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import yaml
 
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
 
-__all__ = ["RunSpec", "baseline_config", "is_zoo_baseline", "plan", "run_preset", "versions"]
+if TYPE_CHECKING:
+    from sb3_t4.experiments.backends import Backend
+
+__all__ = [
+    "RunResult",
+    "RunSpec",
+    "baseline_config",
+    "done_record",
+    "execute_run",
+    "is_zoo_baseline",
+    "plan",
+    "prepare_folder",
+    "run_preset",
+    "versions",
+    "write_done",
+]
 
 TRACE_KEYS = ("operator", "cap_length", "lambda_", "disagreement")
 DONE = "done.json"
@@ -100,8 +121,8 @@ def is_zoo_baseline(algo: str) -> bool:
 
 def baseline_config(algo: str, env: str) -> dict[str, Any]:
     """
-    The YAML entry of a one-step baseline (``sac``, ``td3``, ``dqn``, ``qrdqn``): sb3_t4's ``<algo>_t4.yml`` entry for ``env`` (or its
-    ``default``) with the trace keys removed, so that the baseline and the multi-step variants share every other
+    The YAML entry of a one-step baseline (``sac``, ``td3``, ``dqn``, ``qrdqn``): sb3_t4's ``<algo>_t4.yml`` entry
+    for ``env`` (or its ``default``) with the trace keys removed, so that the baseline and the multi-step variants share every other
     hyperparameter (for Pendulum-v1 this is exactly the zoo's own ``sac.yml`` entry).
     """
     from sb3_t4.zoo import hyperparams_path
@@ -173,44 +194,100 @@ def is_done(folder: Path, spec: RunSpec) -> bool:
     return True
 
 
+def prepare_folder(spec: RunSpec, folder: Path) -> None:
+    """An empty run folder for ``spec`` (a leftover of an interrupted or failed run is deleted), with ``hyperparams.yml``
+    for the zoo's own one-step algorithms."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    if is_zoo_baseline(spec.variant.algo):
+        with open(folder / "hyperparams.yml", "w") as file:
+            yaml.safe_dump(baseline_config(spec.variant.algo, spec.env), file)
+
+
+def succeeded(folder: Path, spec: RunSpec, returncode: int | None) -> bool:
+    """Whether the zoo exited with status 0 and left its evaluations."""
+    return returncode == 0 and (zoo_run_folder(folder, spec) / "evaluations.npz").is_file()
+
+
+def done_record(spec: RunSpec, command: list[str], wall_time_s: float) -> dict[str, Any]:
+    """The content of ``done.json``: the spec's record, the command, the wall time, and the versions and hardware of the
+    machine that ran it (call it there)."""
+    record = spec.record()
+    record.update(
+        command=" ".join(command[1:]).replace(sys.executable, "python"),
+        wall_time_s=round(wall_time_s, 1),
+        finished=time.strftime("%Y-%m-%d %H:%M:%S"),
+        versions=versions(),
+        hardware=hardware(),
+    )
+    return record
+
+
+def write_done(folder: Path, record: dict[str, Any]) -> None:
+    """Write ``done.json`` atomically (a temporary file renamed): the last file of a finished run."""
+    temporary = folder / (DONE + ".tmp")
+    with open(temporary, "w") as file:
+        json.dump(record, file, indent=1)
+    os.replace(temporary, folder / DONE)
+
+
+def _die_with_parent() -> Callable[[], None] | None:
+    """
+    A ``preexec_fn`` that makes the child receive SIGKILL when the thread that started it dies (Linux's
+    ``PR_SET_PDEATHSIG``), or None where that is unavailable. Remote workers start the zoo with it, so that a worker
+    killed by its engine (a cancelled Ray task, a Slurm job ended) takes its zoo process along instead of leaving it
+    writing into a folder that a retry reuses. ``prctl`` is looked up here, in the parent: the child only calls it.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.restype = ctypes.c_int
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(1, signal.SIGKILL, 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before the call
+            os._exit(1)
+
+    return preexec
+
+
 class _Job:
-    def __init__(self, spec: RunSpec, folder: Path, extra_env: dict[str, str]):
+    def __init__(self, spec: RunSpec, folder: Path, extra_env: dict[str, str], die_with_parent: bool = False):
         self.spec, self.folder = spec, folder
-        if folder.exists():  # interrupted or failed before: start clean
-            shutil.rmtree(folder)
-        folder.mkdir(parents=True)
-        if is_zoo_baseline(spec.variant.algo):
-            with open(folder / "hyperparams.yml", "w") as file:
-                yaml.safe_dump(baseline_config(spec.variant.algo, spec.env), file)
+        prepare_folder(spec, folder)
         self.command = spec.command(folder)
         env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **extra_env)
         self.log: TextIO = open(folder / "train.log", "w")
         self.log.write("$ " + " ".join(self.command) + "\n")
         self.log.flush()
         self.start = time.time()
+        self.record: dict[str, Any] | None = None
         self.process = subprocess.Popen(
-            self.command, cwd=folder, env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True
+            self.command,
+            cwd=folder,
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent() if die_with_parent else None,
         )
 
-    def finish(self) -> bool:
-        """Close the log; on success write ``done.json``. True when the run succeeded."""
+    def finish(self, write: bool = True) -> bool:
+        """Close the log; on success keep the ``done.json`` record and (``write``) write it. True when the run succeeded."""
         self.log.close()
-        code = self.process.returncode
-        run = zoo_run_folder(self.folder, self.spec)
-        ok = code == 0 and (run / "evaluations.npz").is_file()
+        ok = succeeded(self.folder, self.spec, self.process.returncode)
         if ok:
-            record = self.spec.record()
-            record.update(
-                command=" ".join(self.command[1:]).replace(sys.executable, "python"),
-                wall_time_s=round(time.time() - self.start, 1),
-                finished=time.strftime("%Y-%m-%d %H:%M:%S"),
-                versions=versions(),
-                hardware=hardware(),
-            )
-            temporary = self.folder / (DONE + ".tmp")
-            with open(temporary, "w") as file:
-                json.dump(record, file, indent=1)
-            os.replace(temporary, self.folder / DONE)
+            self.record = done_record(self.spec, self.command, time.time() - self.start)
+            if write:
+                write_done(self.folder, self.record)
         return ok
 
     def stop(self) -> None:
@@ -226,6 +303,55 @@ class _Job:
         self.log.close()
 
 
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+    """What the execution of one run reports to the driver, from wherever it ran."""
+
+    returncode: int
+    ok: bool
+    wall_time_s: float
+    host: str
+    #: the ``done.json`` content (None when the run failed)
+    record: dict[str, Any] | None = None
+
+
+def execute_run(
+    spec: RunSpec,
+    folder: Path,
+    extra_env: dict[str, str] | None = None,
+    report: Callable[[int], None] | None = None,
+    report_interval: float = 5.0,
+    write: bool = True,
+) -> RunResult:
+    """
+    Execute one run to its end where this is called (a Ray task, a Slurm job): an empty ``folder``, the zoo command with
+    one thread, then, on success, ``done.json`` (when ``write``; otherwise the record travels in the result). An
+    exception here (a cancellation, a signal) stops the zoo first; so does the death of this thread.
+
+    :param report: called about every ``report_interval`` seconds with the run's env steps so far (the Monitor CSV)
+    :return: the exit status, whether the run succeeded, its wall time, the host and the ``done.json`` record
+    """
+    job = _Job(spec, folder, extra_env or {}, die_with_parent=True)
+    last = time.time()
+    try:
+        while job.process.poll() is None:
+            time.sleep(0.5)
+            if report is not None and time.time() - last >= report_interval:
+                last = time.time()
+                report(min(monitor_steps(folder, spec), spec.budget.steps))
+    except BaseException:
+        job.stop()
+        raise
+    ok = job.finish(write=write)
+    return RunResult(
+        returncode=int(job.process.returncode),
+        ok=ok,
+        wall_time_s=round(time.time() - job.start, 1),
+        host=platform.node(),
+        record=job.record,
+    )
+
+
 def _format_time(seconds: float) -> str:
     seconds = max(0, round(seconds))
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
@@ -239,19 +365,25 @@ def run_preset(
     stream: TextIO | None = None,
     dry_run: bool = False,
     extra_env: dict[str, str] | None = None,
+    backend: Backend | None = None,
 ) -> dict[str, list[str]]:
     """
-    Run every (variant, env, seed) of ``preset`` not finished yet, ``n_jobs`` at a time.
+    Run every (variant, env, seed) of ``preset`` not finished yet, on ``backend`` (default: ``n_jobs`` local processes).
 
     :param log_dir: root of the run folders (see the module docstring for the layout)
-    :param n_jobs: parallel worker processes
+    :param n_jobs: parallel worker processes of the default local backend
     :param progress_interval: seconds between two progress lines (runs done, steps, elapsed, estimated time left)
     :param stream: where progress goes (default ``sys.stdout``)
     :param dry_run: only print the plan (the zoo commands) and what would be skipped
+    :param extra_env: environment variables added to every zoo process
+    :param backend: where the runs execute (:mod:`sb3_t4.experiments.backends`: local, Ray or Slurm)
     :return: ``{"skipped": [...], "finished": [...], "failed": [...]}`` (run folders)
     """
+    from sb3_t4.experiments.backends import LocalBackend
+
     stream = stream or sys.stdout
     log_dir = Path(log_dir)
+    backend = backend if backend is not None else LocalBackend(n_jobs)
     specs = plan(preset)
     result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": []}
     todo = []
@@ -264,7 +396,7 @@ def run_preset(
     total_steps = sum(spec.budget.steps for spec in todo)
     print(
         f"[benchmark] preset {preset.name}: {len(specs)} runs, {len(result['skipped'])} finished before (skipped), "
-        f"{len(todo)} to run ({total_steps} env steps) with {n_jobs} worker(s) in {log_dir}",
+        f"{len(todo)} to run ({total_steps} env steps) with {backend.describe()} in {log_dir}",
         file=stream,
         flush=True,
     )
@@ -272,47 +404,44 @@ def run_preset(
         for spec in todo:
             print("  " + " ".join(spec.command(spec.folder(log_dir))[1:]), file=stream)
         return result
+    if not todo:
+        return result
 
-    queue = list(todo)
-    running: list[_Job] = []
+    def say(text: str) -> None:
+        print(f"[benchmark] {text}", file=stream, flush=True)
+
+    backend.open(log_dir, extra_env or {}, say)
     done_steps, start, last = 0, time.time(), 0.0
     try:
-        while queue or running:
-            while queue and len(running) < n_jobs:
-                spec = queue.pop(0)
-                running.append(_Job(spec, spec.folder(log_dir), extra_env or {}))
-            time.sleep(0.5)
-            for job in list(running):
-                if job.process.poll() is None:
-                    continue
-                running.remove(job)
-                ok = job.finish()
-                done_steps += job.spec.budget.steps
-                result["finished" if ok else "failed"].append(str(job.folder))
-                status = "done" if ok else f"FAILED (exit {job.process.returncode}, see {job.folder / 'train.log'})"
-                print(
-                    f"[benchmark] {job.spec.variant.name} {job.spec.env} seed {job.spec.seed}: {status} "
-                    f"in {_format_time(time.time() - job.start)}",
-                    file=stream,
-                    flush=True,
+        backend.submit(todo)
+        while True:
+            for outcome in backend.poll():
+                done_steps += outcome.spec.budget.steps
+                result["finished" if outcome.ok else "failed"].append(str(outcome.spec.folder(log_dir)))
+                say(
+                    f"{outcome.spec.variant.name} {outcome.spec.env} seed {outcome.spec.seed}: {outcome.status} "
+                    f"in {_format_time(outcome.seconds)}"
                 )
+            n_done = len(result["finished"]) + len(result["failed"])
             now = time.time()
-            if now - last >= progress_interval or not (queue or running):
+            if now - last >= progress_interval or n_done == len(todo):
                 last = now
-                current = done_steps + sum(min(monitor_steps(job.folder, job.spec), job.spec.budget.steps) for job in running)
+                running = backend.running()
+                current = done_steps + sum(min(steps, spec.budget.steps) for spec, steps in running.items())
                 elapsed = now - start
                 left = (total_steps - current) * elapsed / current if current > 0 else float("nan")
-                n_done = len(result["finished"]) + len(result["failed"])
-                print(
-                    f"[benchmark] runs {n_done}/{len(todo)} done ({len(running)} running, {len(result['failed'])} failed), "
+                say(
+                    f"runs {n_done}/{len(todo)} done ({len(running)} running, {len(result['failed'])} failed), "
                     f"steps {current}/{total_steps} ({100 * current / max(total_steps, 1):.0f}%), "
-                    f"elapsed {_format_time(elapsed)}, left ~{_format_time(left) if left == left else '?'}",
-                    file=stream,
-                    flush=True,
+                    f"elapsed {_format_time(elapsed)}, left ~{_format_time(left) if left == left else '?'}"
                 )
+            if n_done == len(todo):
+                break
+            time.sleep(backend.poll_interval)
     except KeyboardInterrupt:
-        print("[benchmark] interrupted: stopping the workers (their runs restart cleanly next time)", file=stream)
-        for job in running:
-            job.stop()
+        say(f"interrupted: {backend.stop_note} (their runs restart cleanly next time)")
+        backend.cancel()
         raise
+    finally:
+        backend.close()
     return result
