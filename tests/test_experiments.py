@@ -44,6 +44,8 @@ def fake_run(
     scalars: dict[str, list[tuple[int, float]]] | None = None,
     preset: str = "synthetic",
     label: str | None = None,
+    episode_seconds: float | None = None,
+    wall_time_s: float | None = None,
 ) -> Path:
     """A run folder as the runner leaves it: done.json, the zoo's evaluations.npz and config.yml, optional TensorBoard."""
     folder = root / preset / variant / env / f"seed_{seed}"
@@ -65,7 +67,13 @@ def fake_run(
         "eval_episodes": 2,
         "params": {},
     }
+    if wall_time_s is not None:
+        record["wall_time_s"] = wall_time_s
     (folder / DONE).write_text(json.dumps(record))
+    if episode_seconds is not None:  # the training Monitor: episodes of 500 steps, each taking episode_seconds
+        lines = ["#" + json.dumps({"t_start": 0.0, "env_id": env}), "r,l,t"]
+        lines += [f"1.0,500,{episode_seconds * (i + 1)}" for i in range(int(STEPS[-1]) // 500)]
+        (zoo / "0.monitor.csv").write_text("\n".join(lines) + "\n")
     if scalars:
         from torch.utils.tensorboard import SummaryWriter
 
@@ -233,6 +241,59 @@ def test_cap_ablation_on_synthetic_logs(synthetic):
     assert rows[("t4", 5)]["n_seeds"] == 4
     table = pd.read_csv(out / "cap_ablation.csv", comment="#")
     assert len(table) == 5 and set(table.env) == {"Hopper-v5"}
+
+
+def test_wall_clock_curves_wall_times_and_an_ablation_across_presets(tmp_path):
+    """Hand-checkable numbers of the tables added for the Hopper report, on a log set of three presets."""
+    root = tmp_path / "logs"
+    for seed, seconds in ((0, 10.0), (1, 20.0)):
+        t4 = {"operator": "t4", "cap_length": 5, "disagreement": "paper"}
+        fake_run(
+            root,
+            "sac_t4",
+            "sac_t4",
+            "Hopper-v5",
+            seed,
+            returns_of(0.5 * RAMP, HOPPER),
+            config=t4,
+            preset="hopper",
+            episode_seconds=seconds,
+            wall_time_s=8 * seconds + 5,
+        )
+        for cap, preset in ((5, "hopper"), (3, "hopper-ablation")):
+            fake_run(
+                root,
+                f"sac_n{cap}",
+                "sac",
+                "Hopper-v5",
+                seed,
+                returns_of(cap / 10 * RAMP, HOPPER),
+                config={"n_steps": cap},
+                preset=preset,
+                episode_seconds=seconds,
+                wall_time_s=100.0,
+            )
+        fake_run(root, "sac_n7", "sac", "Hopper-v5", seed, returns_of(RAMP, HOPPER), config={"n_steps": 7}, preset="other")
+    out = tmp_path / "out"
+    result = analysis.analyze(root, out, preset=("hopper", "hopper-ablation"), reps=200, command="pytest presets")
+    assert result["runs"] == 6  # the "other" preset is left out
+    # wall clock: 500-step episodes of 10 s and 20 s -> evaluation at 4000 steps after 80 s and 160 s: 2 minutes on average
+    wall = pd.read_csv(out / "learning_curves_wall.csv", comment="#")
+    last = wall[(wall.variant == "sac_t4")].iloc[-1]
+    assert last["wall_minutes"] == pytest.approx(2.0) and last["mean"] == pytest.approx(returns_of(0.5, HOPPER))
+    assert wall[wall.variant == "sac_t4"].iloc[0]["wall_minutes"] == pytest.approx((20 + 40) / 2 / 60)
+    assert (out / "learning_curves_wall.png").is_file()
+    # every run's wall time and speed
+    walls = pd.read_csv(out / "wall_times.csv", comment="#")
+    row = walls[(walls.variant == "sac_t4") & (walls.seed == 1)].iloc[0]
+    assert row["wall_time_s"] == 165 and row["steps_per_s"] == pytest.approx(4000 / 165)
+    # the probability of improvement at half the budget: T4 (0.25 at 2000 steps) against n_steps=5 (0.25) and 3 (0.15)
+    poi = result["poi"]
+    assert poi["early_50: sac_t4 > sac_n3"][0] == pytest.approx(1.0) and poi["early_50: sac_t4 > sac_n5"][0] == 0.5
+    # SB3's n_steps=K is ablated across the two presets: K=3 from hopper-ablation, K=5 from hopper
+    rows = {(r["operator"], r["cap_length"]): r for r in result["ablation"]}
+    assert set(rows) == {("sb3_nstep", 3), ("sb3_nstep", 5)}
+    assert rows[("sb3_nstep", 3)]["final"] == pytest.approx(0.3) and rows[("sb3_nstep", 5)]["early_50"] == pytest.approx(0.25)
 
 
 def test_analysis_accepts_a_subset(tmp_path):

@@ -1,0 +1,181 @@
+"""Reading finished runs: ``done.json``, RL Zoo's evaluations, config and Monitor file, and the TensorBoard scalars."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_t4.experiments.runner import DONE
+from sb3_t4.operators import OPERATORS
+
+__all__ = ["TRACE_TAGS", "Run", "is_t4", "load_runs", "ordered_variants", "wall_clock"]
+
+TRACE_TAGS = ("train/trace_length", "train/trace_coef", "train/disagreement")
+#: Report order of the critic targets that are not registered operators (before every operator but one-step).
+_BASELINE_ORDER = {"one_step": -2, "sb3_nstep": -1}
+
+
+@dataclasses.dataclass
+class Run:
+    """One finished run: its record (``done.json``), evaluations, logged trace scalars and wall-clock times."""
+
+    folder: Path
+    record: dict[str, Any]
+    timesteps: np.ndarray  # [n_evals]
+    returns: np.ndarray  # [n_evals], mean over the evaluation episodes
+    config: dict[str, Any]
+    scalars: dict[str, tuple[np.ndarray, np.ndarray]]  # tag -> (steps [n], values [n])
+    wall_times: np.ndarray | None = None  # [n_evals] seconds since the start of training (Monitor file), None if unknown
+
+    @property
+    def variant(self) -> str:
+        return self.record["variant"]
+
+    @property
+    def env(self) -> str:
+        return self.record["env"]
+
+    @property
+    def seed(self) -> int:
+        return int(self.record["seed"])
+
+    @property
+    def label(self) -> str:
+        return self.record.get("label") or self.variant
+
+    @property
+    def operator(self) -> str:
+        """The critic target: the multi-step operator, ``sb3_nstep`` (SB3's own ``n_steps>1``) or ``one_step``."""
+        if "operator" in self.config:
+            return str(self.config["operator"])
+        return "sb3_nstep" if int(self.config.get("n_steps", 1)) > 1 else "one_step"
+
+    @property
+    def cap_length(self) -> int:
+        if "operator" in self.config:
+            return int(self.config.get("cap_length", 5))
+        return int(self.config.get("n_steps", 1))
+
+    @property
+    def backbone(self) -> str:
+        return self.record["algo"].split("_")[0]
+
+    @property
+    def disagreement(self) -> str:
+        """T4's proxy as the run was given it (``paper`` unless the config says otherwise)."""
+        return str(self.config.get("disagreement", "paper")).strip("'\"")
+
+
+def _read_config(path: Path) -> dict[str, Any]:
+    import yaml
+
+    if not path.is_file():
+        return {}
+    with open(path) as file:
+        loaded = yaml.load(file, Loader=yaml.UnsafeLoader)  # the zoo saves an OrderedDict
+    return dict(loaded or {})
+
+
+def _read_scalars(folder: Path, tags: Sequence[str] = TRACE_TAGS) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    files = sorted(folder.glob("tb/**/events.out.tfevents.*"))
+    if not files:
+        return {}
+    try:
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    except ImportError:  # pragma: no cover - tensorboard is in the zoo extra
+        return {}
+    found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for path in files:
+        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        for tag in tags:
+            if tag in accumulator.Tags().get("scalars", []):
+                events = accumulator.Scalars(tag)
+                steps = np.array([event.step for event in events], dtype=np.int64)
+                values = np.array([event.value for event in events], dtype=float)
+                if tag in found:
+                    steps, values = np.concatenate([found[tag][0], steps]), np.concatenate([found[tag][1], values])
+                found[tag] = (steps, values)
+    return found
+
+
+def wall_clock(monitor_csv: Path, timesteps: np.ndarray) -> np.ndarray | None:
+    """
+    Seconds since the start of training at each of ``timesteps``, from the training env's Monitor file: the
+    cumulative episode lengths give the step at the end of each episode and ``t`` its wall-clock time; in between
+    they are interpolated linearly (evaluation time is included, as it is in what a user waits). ``None`` without a
+    Monitor file or finished episode.
+    """
+    try:
+        data = np.loadtxt(monitor_csv, delimiter=",", skiprows=2, ndmin=2)
+    except (OSError, ValueError):
+        return None
+    if data.size == 0:
+        return None
+    steps = np.concatenate([[0.0], np.cumsum(data[:, 1])])
+    seconds = np.concatenate([[0.0], data[:, 2]])
+    if steps[-1] <= 0:
+        return None
+    rate = seconds[-1] / steps[-1]  # beyond the last finished episode: its average pace
+    times = np.interp(timesteps, steps, seconds)
+    beyond = np.asarray(timesteps, dtype=float) > steps[-1]
+    times[beyond] = seconds[-1] + (np.asarray(timesteps, dtype=float)[beyond] - steps[-1]) * rate
+    return times
+
+
+def load_runs(log_dir: str | Path, preset: str | None = None, read_scalars: bool = True) -> list[Run]:
+    """Every finished run under ``log_dir`` (searched recursively for ``done.json``), optionally of one preset."""
+    runs = []
+    for done in sorted(Path(log_dir).rglob(DONE)):
+        with open(done) as file:
+            record = json.load(file)
+        if preset is not None and record.get("preset") != preset:
+            continue
+        folder = done.parent
+        candidates = list(folder.glob(f"zoo/*/{record['env']}_*/evaluations.npz"))
+        if not candidates:
+            continue
+        evaluations = np.load(candidates[0])
+        zoo_run = candidates[0].parent
+        timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
+        runs.append(
+            Run(
+                folder=folder,
+                record=record,
+                timesteps=timesteps,
+                returns=np.asarray(evaluations["results"], dtype=float).mean(axis=1),
+                config=_read_config(zoo_run / record["env"] / "config.yml"),
+                scalars=_read_scalars(folder) if read_scalars else {},
+                wall_times=wall_clock(zoo_run / "0.monitor.csv", timesteps),
+            )
+        )
+    return runs
+
+
+def operator_rank(operator: str) -> tuple[int, str]:
+    """Report rank of a critic target: one-step, SB3's n-step, then the registered operators by ``order``."""
+    if operator in _BASELINE_ORDER:
+        return _BASELINE_ORDER[operator], operator
+    cls = OPERATORS.get(operator)
+    return (cls.order if cls is not None else 1_000), operator
+
+
+def ordered_variants(runs: list[Run]) -> list[str]:
+    """The variants of ``runs`` in report order: backbone, critic target, cap length, T4 proxy, name."""
+    first: dict[str, tuple[Any, ...]] = {}
+    for run in runs:
+        first.setdefault(
+            run.variant,
+            (run.backbone, operator_rank(run.operator), run.cap_length, run.disagreement != "paper", run.variant),
+        )
+    return sorted(first, key=lambda v: first[v])
+
+
+def is_t4(runs: list[Run], variant: str) -> bool:
+    """Whether ``variant``'s runs use T4 (the variants the report compares with each baseline)."""
+    return next(r.operator for r in runs if r.variant == variant) == "t4"

@@ -1,0 +1,736 @@
+"""
+The benchmark report: :func:`analyze` reads the finished runs (:mod:`.loading`) and runs one function per section over
+a :class:`Context`; each section computes its numbers (:mod:`.scores`), writes them as CSV, draws its figure from them
+(:mod:`.figures`) and adds its text to ``report.md``.
+
+Sections: the runs found, the reference scores, per-run scores, learning curves against environment steps and
+against wall-clock time, aggregates over tasks (IQM, median, mean, optimality gap with stratified-bootstrap CIs), the
+IQM over training, the probability of improvement of T4 over each baseline, the truncation length and disagreement
+over training, the cap-length ablation and every run's wall time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_t4.experiments.analysis import figures
+from sb3_t4.experiments.analysis.loading import TRACE_TAGS, Run, is_t4, load_runs, ordered_variants
+from sb3_t4.experiments.analysis.scores import (
+    SCORES,
+    STATISTICS,
+    aggregate_scores,
+    bootstrap_mean_ci,
+    early_budget,
+    probability_of_improvement,
+    run_scores,
+    score_matrix,
+    stratified_bootstrap_ci,
+)
+from sb3_t4.experiments.references import measure_random, reference_for
+from sb3_t4.reporting import hardware, markdown_table, versions
+
+__all__ = ["Context", "Writer", "analyze"]
+
+#: Critic targets whose cap length is ablated when runs with several caps are found.
+ABLATED = ("t4", "pql", "nstep", "retrace", "sb3_nstep")
+
+
+class Writer:
+    """Writes CSVs and PNGs under ``out``, each stamped with the command, versions and hardware."""
+
+    def __init__(self, out: Path, command: str):
+        self.out = out
+        out.mkdir(parents=True, exist_ok=True)
+        self.versions = versions()
+        self.hardware = hardware()
+        self.command = command
+        self.date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        self.files: list[str] = []
+
+    @property
+    def stamp_lines(self) -> list[str]:
+        return [
+            f"command: {self.command}",
+            "versions: " + ", ".join(f"{key} {value}" for key, value in self.versions.items()),
+            f"hardware: {self.hardware}; written {self.date}",
+        ]
+
+    def csv(self, name: str, rows: list[dict[str, Any]], columns: Sequence[str] | None = None) -> None:
+        import csv
+
+        columns = list(columns or (rows[0].keys() if rows else []))
+        with open(self.out / name, "w", newline="") as file:
+            for line in self.stamp_lines:
+                file.write(f"# {line}\n")
+            writer = csv.DictWriter(file, fieldnames=columns, extrasaction="ignore")
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({key: _round(value) for key, value in row.items()})
+        self.files.append(name)
+
+    def png(self, figure: Any, name: str) -> None:
+        import matplotlib.pyplot as plt
+
+        figure.text(0.005, 0.003, "\n".join(self.stamp_lines), fontsize=5.5, color="0.35", va="bottom", ha="left")
+        figure.savefig(self.out / name, dpi=90)
+        plt.close(figure)
+        self.files.append(name)
+
+
+def _round(value: Any) -> Any:
+    if isinstance(value, float | np.floating):
+        return float(f"{float(value):.8g}") if math.isfinite(value) else value
+    return value
+
+
+def _fmt(point: float, low: float | None = None, high: float | None = None, digits: int = 2) -> str:
+    if low is None:
+        return f"{point:.{digits}f}"
+    return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+@dataclasses.dataclass
+class Context:
+    """What the sections share: the runs and their order, the writer, and the numbers earlier sections computed."""
+
+    log_dir: Path
+    runs: list[Run]
+    writer: Writer
+    reps: int
+    report: list[str]
+    variants: list[str] = dataclasses.field(default_factory=list)
+    labels: dict[str, str] = dataclasses.field(default_factory=dict)
+    envs: list[str] = dataclasses.field(default_factory=list)
+    colours: dict[str, Any] = dataclasses.field(default_factory=dict)
+    result: dict[str, Any] = dataclasses.field(default_factory=dict)
+    references: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    norm_envs: list[str] = dataclasses.field(default_factory=list)
+    #: (variant, env, seed) -> scores of the run (:func:`~sb3_t4.experiments.analysis.scores.run_scores`)
+    table: dict[tuple[str, str, int], dict[str, float]] = dataclasses.field(default_factory=dict)
+    score_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    aggregates: dict[str, dict[str, dict[str, tuple[float, float, float]]]] = dataclasses.field(default_factory=dict)
+    matrices: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    seeds_used: dict[str, list[int]] = dataclasses.field(default_factory=dict)
+    poi_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    trace_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    ablation_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def group(self, **match: Any) -> list[Run]:
+        """The runs whose attributes equal ``match`` (``variant=..., env=...``)."""
+        return [run for run in self.runs if all(getattr(run, key) == value for key, value in match.items())]
+
+    def normalised(self, run: Run) -> np.ndarray:
+        ref = self.references[run.env]
+        return (run.returns - ref["random"]) / (ref["expert"] - ref["random"])
+
+
+# ---------------------------------------------------------------------------------- sections
+
+
+def runs_section(ctx: Context) -> None:
+    """The runs found: seeds per variant and env, budgets, training versions and hardware."""
+    runs = ctx.runs
+    presets = sorted({run.record["preset"] for run in runs})
+    ctx.report += ["", "## Runs", ""]
+    ctx.report += [
+        f"Finished runs found under `{ctx.log_dir}`: **{len(runs)}** (presets: {', '.join(presets)}). "
+        "Each is one `python -m rl_zoo3.train` process (single-threaded torch) with the zoo's YAML of its algorithm "
+        "(for the zoo's one-step `sac`/`td3`: sb3_t4's `sac_t4`/`td3_t4` entry without the trace keys), the budget of "
+        "the preset and the variant's `-params`. Scores are the mean return of the deterministic policy over the "
+        "evaluation episodes of RL Zoo's `EvalCallback` (`evaluations.npz`).",
+        "",
+    ]
+    count_rows = []
+    for variant in ctx.variants:
+        row: list[Any] = [f"`{variant}`", ctx.labels[variant]]
+        for env in ctx.envs:
+            seeds = sorted(run.seed for run in ctx.group(variant=variant, env=env))
+            row.append(f"{len(seeds)} ({', '.join(map(str, seeds))})" if seeds else "0")
+        example = ctx.group(variant=variant)[0]
+        row.append(f"`{example.operator}` K={example.cap_length}")
+        count_rows.append(row)
+    ctx.report.append(markdown_table(["variant", "label", *[f"{env} seeds" for env in ctx.envs], "critic target"], count_rows))
+    budgets = []
+    for env in ctx.envs:
+        run = ctx.group(env=env)[0]
+        wall = [r.record["wall_time_s"] for r in ctx.group(env=env) if "wall_time_s" in r.record]
+        budgets.append(
+            [
+                env,
+                run.record["steps"],
+                run.record["eval_freq"],
+                run.record["eval_episodes"],
+                f"{np.mean(wall):.0f}" if wall else "-",
+                f"`{run.record.get('command', '')}`",
+            ]
+        )
+    ctx.report += [
+        "",
+        markdown_table(["env", "steps", "eval every", "eval episodes", "mean wall s/run", "example command"], budgets),
+    ]
+    train_versions = {json.dumps(run.record.get("versions", {}), sort_keys=True) for run in runs}
+    train_hardware = {run.record.get("hardware", "?") for run in runs}
+    ctx.report += [
+        "",
+        "Training versions: " + "; ".join(", ".join(f"{k} {v}" for k, v in json.loads(t).items()) for t in train_versions),
+        "",
+        "Training hardware: " + "; ".join(sorted(train_hardware)),
+    ]
+
+
+def references_section(ctx: Context, random_scores: dict[str, float] | None, random_episodes: int) -> None:
+    """Random and expert returns of each env (the min-max normalisation), measured where no table gives them."""
+    for env in ctx.envs:
+        reference = reference_for(env)
+        if reference is None:
+            continue
+        random, random_std, random_source = reference.random, None, reference.random_source
+        if random is None:
+            if random_scores and env in random_scores:
+                random, random_source = random_scores[env], "given"
+            else:
+                random, random_std = measure_random(env, episodes=random_episodes)
+                random_source = f"measured: uniform-random policy, {random_episodes} episodes (seeds 0..{random_episodes - 1})"
+        ctx.references[env] = {
+            "env": env,
+            "random": random,
+            "random_std": random_std,
+            "random_source": random_source,
+            "expert": reference.expert,
+            "expert_source": reference.expert_source,
+        }
+    columns = ["env", "random", "random_std", "random_source", "expert", "expert_source"]
+    ctx.writer.csv("references.csv", list(ctx.references.values()), columns)
+    ctx.result["references"] = ctx.references
+    rows = [
+        [
+            r["env"],
+            _fmt(r["random"]) + (f" (std {r['random_std']:.1f})" if r["random_std"] is not None else ""),
+            r["random_source"],
+            _fmt(r["expert"]),
+            r["expert_source"],
+        ]
+        for r in ctx.references.values()
+    ]
+    ctx.report += ["", "## Reference scores (min-max normalisation)", ""]
+    ctx.report.append(markdown_table(["env", "random", "random source", "expert", "expert source"], rows))
+    ctx.report += [
+        "",
+        "MuJoCo references are the paper's Table 4: D4RL's values, which D4RL set on the **-v2** tasks, applied here "
+        "unchanged to -v5; Humanoid uses Table 4's Minari row (random 78.85, expert 9024.95). Pendulum-v1's expert "
+        "is RL Zoo's benchmark of its SAC agent, InvertedPendulum-v5's the maximum return; their random scores are "
+        "measured. A normalised score of 1 is expert level; Pendulum's expert is itself a SAC agent, so scores "
+        "slightly above 1 are expected there.",
+    ]
+    missing = [env for env in ctx.envs if env not in ctx.references]
+    if missing:
+        ctx.report += ["", f"No reference for {missing}: left out of the normalised aggregates."]
+    ctx.norm_envs = [env for env in ctx.envs if env in ctx.references]
+
+
+def scores_section(ctx: Context) -> None:
+    """Per-run scores (``scores.csv``) and every evaluation (``eval_returns.csv``)."""
+    curve_rows = []
+    for run in ctx.runs:
+        if run.env not in ctx.references:
+            continue
+        ref = ctx.references[run.env]
+        scores = run_scores(run, ref["random"], ref["expert"])
+        ctx.table[(run.variant, run.env, run.seed)] = scores
+        steps = int(run.record["steps"])
+        ctx.score_rows.append(
+            {
+                "variant": run.variant,
+                "env": run.env,
+                "seed": run.seed,
+                **scores,
+                "early_25_step": early_budget(steps, run.timesteps, 0.25),
+                "early_50_step": early_budget(steps, run.timesteps, 0.5),
+            }
+        )
+        walls = run.wall_times if run.wall_times is not None else np.full(len(run.timesteps), np.nan)
+        normalised = ctx.normalised(run)
+        for t, value, norm, wall in zip(run.timesteps, run.returns, normalised, walls, strict=True):
+            curve_rows.append(
+                {
+                    "variant": run.variant,
+                    "env": run.env,
+                    "seed": run.seed,
+                    "timestep": int(t),
+                    "wall_time_s": wall,
+                    "return": value,
+                    "normalised": norm,
+                }
+            )
+    ctx.writer.csv("scores.csv", ctx.score_rows)
+    ctx.writer.csv("eval_returns.csv", curve_rows)
+    ctx.result["scores"] = ctx.table
+
+
+def _mean_curves(ctx: Context, abscissa: Callable[[list[Run], int], np.ndarray | None], x: str) -> list[dict[str, Any]]:
+    """Mean and 95% bootstrap band of the returns over the seeds of each (env, variant) at the points ``abscissa``."""
+    rows = []
+    for env in ctx.envs:
+        for variant in ctx.variants:
+            group = ctx.group(env=env, variant=variant)
+            if not group:
+                continue
+            length = min(len(run.timesteps) for run in group)
+            xs = abscissa(group, length)
+            if xs is None:
+                continue
+            mean, low, high = bootstrap_mean_ci(np.stack([run.returns[:length] for run in group]), reps=ctx.reps)
+            for t, m, lo, hi in zip(xs, mean, low, high, strict=True):
+                rows.append(
+                    {"env": env, "variant": variant, x: t, "n_seeds": len(group), "mean": m, "ci_low": lo, "ci_high": hi}
+                )
+    return rows
+
+
+def _mean_wall_times(group: list[Run], length: int) -> np.ndarray | None:
+    walls = [run.wall_times[:length] for run in group if run.wall_times is not None]
+    return np.mean(walls, axis=0) / 60.0 if len(walls) == len(group) else None
+
+
+def learning_curves_section(ctx: Context) -> None:
+    """Returns against environment steps and against wall-clock minutes (the mean over seeds of each evaluation's time)."""
+    rows = _mean_curves(ctx, lambda group, length: group[0].timesteps[:length].astype(int), "timestep")
+    ctx.writer.csv("learning_curves.csv", rows)
+    title = "Learning curves: mean over seeds, 95% bootstrap band"
+    figures.learning_curves_figure(ctx, rows, "timestep", "learning_curves.png", "environment steps", title)
+    wall_rows = _mean_curves(ctx, _mean_wall_times, "wall_minutes")
+    if wall_rows:
+        ctx.writer.csv("learning_curves_wall.csv", wall_rows)
+        title = "Learning curves against wall-clock time (mean time of each evaluation over seeds; 95% bootstrap band)"
+        figures.learning_curves_figure(ctx, wall_rows, "wall_minutes", "learning_curves_wall.png", "wall-clock minutes", title)
+
+
+def aggregates_section(ctx: Context) -> None:
+    """IQM, median, mean and optimality gap of every score over the tasks with a reference (``aggregates.csv``)."""
+    if not ctx.norm_envs:
+        ctx.result["aggregates"] = {}
+        return
+    rows = []
+    for score in SCORES:
+        score_dict = {}
+        for variant in ctx.variants:
+            matrix, seeds = score_matrix(ctx.table, variant, ctx.norm_envs, score)
+            if len(seeds):
+                score_dict[variant] = matrix
+                ctx.seeds_used[variant] = seeds
+        ctx.matrices[score] = score_dict
+        ctx.aggregates[score] = aggregate_scores(score_dict, reps=ctx.reps) if score_dict else {}
+        for variant, stats in ctx.aggregates[score].items():
+            for name, (point, low, high) in stats.items():
+                rows.append(
+                    {
+                        "score": score,
+                        "variant": variant,
+                        "statistic": name,
+                        "point": point,
+                        "ci_low": low,
+                        "ci_high": high,
+                        "n_runs": len(ctx.seeds_used[variant]),
+                        "n_tasks": len(ctx.norm_envs),
+                    }
+                )
+    ctx.writer.csv("aggregates.csv", rows)
+    ctx.result["aggregates"] = ctx.aggregates
+    if any(ctx.aggregates.values()):
+        figures.aggregates_figure(ctx)
+
+
+def _common_fractions(runs: list[Run], envs: Sequence[str]) -> np.ndarray:
+    """The evaluation points (as fractions of the budget) of the env with the fewest evaluations."""
+    best = None
+    for env in envs:
+        run = next(r for r in runs if r.env == env)
+        fractions = run.timesteps / float(run.record["steps"])
+        if best is None or len(fractions) < len(best):
+            best = fractions
+    return np.asarray(best, dtype=float)
+
+
+def iqm_curve_section(ctx: Context) -> None:
+    """IQM of the normalised returns over training, on the fractions of the budget (Figure 4 style)."""
+    if not ctx.seeds_used:
+        return
+    from rliable import metrics
+
+    fractions = _common_fractions(ctx.runs, ctx.norm_envs)
+    rows = []
+    for variant, seeds in ctx.seeds_used.items():
+        per_seed = []
+        for seed in seeds:
+            per_env = []
+            for env in ctx.norm_envs:
+                run = ctx.group(variant=variant, env=env, seed=seed)[0]
+                per_env.append(np.interp(fractions, run.timesteps / float(run.record["steps"]), ctx.normalised(run)))
+            per_seed.append(np.stack(per_env, axis=0))  # [n_tasks, n_points]
+        scores = np.stack(per_seed, axis=0)  # [n_runs, n_tasks, n_points]
+
+        def iqm_over_time(x: np.ndarray) -> np.ndarray:
+            return np.array([metrics.aggregate_iqm(x[..., j]) for j in range(x.shape[-1])])
+
+        point, low, high = stratified_bootstrap_ci(iqm_over_time, scores, reps=max(ctx.reps // 4, 200))
+        for j, fraction in enumerate(fractions):
+            rows.append(
+                {
+                    "variant": variant,
+                    "budget_fraction": fraction,
+                    "iqm": point[j],
+                    "ci_low": low[j],
+                    "ci_high": high[j],
+                    "n_runs": scores.shape[0],
+                    "n_tasks": len(ctx.norm_envs),
+                }
+            )
+    ctx.writer.csv("iqm_curve.csv", rows)
+    budgets = ", ".join(f"{env}: {ctx.group(env=env)[0].record['steps']}" for env in ctx.norm_envs)
+    figures.iqm_curve_figure(ctx, rows, budgets)
+
+
+def probability_of_improvement_section(ctx: Context) -> None:
+    """P(T4 variant > baseline) on the final, AUC and 50%-budget scores, for each pair of the same backbone."""
+    ctx.result["poi"] = {}
+    if not ctx.matrices:
+        return
+    from rliable import metrics
+
+    t4_variants = [v for v in ctx.variants if is_t4(ctx.runs, v) and v in ctx.seeds_used]
+    backbone = {v: ctx.group(variant=v)[0].backbone for v in ctx.variants}
+    for score in ("final", "auc", "early_50"):
+        pairs, names = {}, {}
+        for t4 in t4_variants:
+            for base in ctx.variants:
+                if is_t4(ctx.runs, base) or base not in ctx.seeds_used or backbone[base] != backbone[t4]:
+                    continue
+                pairs[f"{t4} > {base}"] = (ctx.matrices[score][t4], ctx.matrices[score][base])
+                names[f"{t4} > {base}"] = (t4, base)
+        for key, (point, low, high) in probability_of_improvement(pairs, reps=ctx.reps).items():
+            ctx.result["poi"][f"{score}: {key}"] = (point, low, high)
+            x, y = pairs[key]
+            per_task = {
+                f"p_{env}": float(metrics.probability_of_improvement(x[:, [j]], y[:, [j]]))
+                for j, env in enumerate(ctx.norm_envs)
+            }
+            ctx.poi_rows.append(
+                {
+                    "score": score,
+                    "x": names[key][0],
+                    "y": names[key][1],
+                    "p_x_better": point,
+                    "ci_low": low,
+                    "ci_high": high,
+                    **per_task,
+                }
+            )
+    if ctx.poi_rows:
+        ctx.writer.csv("probability_of_improvement.csv", ctx.poi_rows)
+        figures.probability_of_improvement_figure(ctx)
+
+
+def _binned(runs: list[Run], tag: str, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-run means of a scalar in ``width``-step bins; ``(bin_ends [n_bins], values [n_runs, n_bins])`` (NaN: none)."""
+    max_step = max(int(run.record["steps"]) for run in runs)
+    edges = np.arange(0, max_step + width, width)
+    values = np.full((len(runs), len(edges) - 1), np.nan)
+    for i, run in enumerate(runs):
+        if tag not in run.scalars:
+            continue
+        steps, data = run.scalars[tag]
+        which = np.clip(np.searchsorted(edges, steps, side="left") - 1, 0, len(edges) - 2)
+        for b in np.unique(which):
+            values[i, b] = data[which == b].mean()
+    return edges[1:], values
+
+
+def trace_section(ctx: Context) -> None:
+    """The logged trace statistics per evaluation interval, mean and band over seeds (``trace_length.csv``)."""
+    multistep = [v for v in ctx.variants if any(TRACE_TAGS[0] in r.scalars for r in ctx.group(variant=v))]
+    for env in ctx.envs:
+        for variant in multistep:
+            group = [r for r in ctx.group(env=env, variant=variant) if TRACE_TAGS[0] in r.scalars]
+            if not group:
+                continue
+            for tag in TRACE_TAGS:
+                ends, values = _binned(group, tag, int(group[0].record["eval_freq"]))
+                keep = ~np.isnan(values).any(axis=0)
+                if not keep.any():
+                    continue
+                mean, low, high = bootstrap_mean_ci(values[:, keep], reps=ctx.reps)
+                for t, m, lo, hi in zip(ends[keep], mean, low, high, strict=True):
+                    ctx.trace_rows.append(
+                        {
+                            "env": env,
+                            "variant": variant,
+                            "tag": tag,
+                            "step_bin_end": int(t),
+                            "n_seeds": len(group),
+                            "mean": m,
+                            "ci_low": lo,
+                            "ci_high": hi,
+                        }
+                    )
+    if ctx.trace_rows:
+        ctx.writer.csv("trace_length.csv", ctx.trace_rows)
+        figures.trace_figure(ctx)
+
+
+def _ablation_groups(ctx: Context) -> dict[tuple[str, str, str], dict[int, list[Run]]]:
+    """``(env, backbone, operator) -> K -> runs`` for the targets run with two or more caps (T4: the paper proxy)."""
+    groups: dict[tuple[str, str, str], dict[int, list[Run]]] = {}
+    for run in ctx.runs:
+        if run.env not in ctx.references or run.operator not in ABLATED:
+            continue
+        if run.operator == "t4" and run.disagreement != "paper":
+            continue
+        groups.setdefault((run.env, run.backbone, run.operator), {}).setdefault(run.cap_length, []).append(run)
+    return {key: dict(sorted(caps.items())) for key, caps in groups.items() if len(caps) >= 2}
+
+
+def cap_ablation_section(ctx: Context) -> None:
+    """Score against the cap length K per method (the paper's Figure 1a), with SB3's own n_steps=K as a method."""
+    groups = _ablation_groups(ctx)
+    curves: dict[tuple[str, str, str], list[tuple[int, np.ndarray, np.ndarray, int]]] = {}
+    for (env, backbone, operator), caps in groups.items():
+        for cap, group in caps.items():
+            row: dict[str, Any] = {
+                "env": env,
+                "backbone": backbone,
+                "operator": operator,
+                "cap_length": cap,
+                "n_seeds": len(group),
+            }
+            for score in ("final", "auc", "early_50"):
+                values = np.array([ctx.table[(r.variant, r.env, r.seed)][score] for r in group])
+                mean, low, high = bootstrap_mean_ci(values, reps=ctx.reps)
+                row.update({score: float(mean), f"{score}_ci_low": float(low), f"{score}_ci_high": float(high)})
+            ctx.ablation_rows.append(row)
+            length = min(len(r.timesteps) for r in group)
+            mean_curve = np.stack([r.returns[:length] for r in group]).mean(axis=0)
+            curves.setdefault((env, backbone, operator), []).append((cap, group[0].timesteps[:length], mean_curve, len(group)))
+    ctx.result["ablation"] = ctx.ablation_rows
+    if ctx.ablation_rows:
+        ctx.writer.csv("cap_ablation.csv", ctx.ablation_rows)
+        figures.cap_ablation_figures(ctx, curves)
+
+
+def wall_time_section(ctx: Context) -> None:
+    """Every run's wall time (``done.json``) and its env steps per second (``wall_times.csv``)."""
+    rows = []
+    for variant in ctx.variants:
+        for run in sorted(ctx.group(variant=variant), key=lambda r: (r.env, r.seed)):
+            wall = run.record.get("wall_time_s")
+            rows.append(
+                {
+                    "variant": run.variant,
+                    "env": run.env,
+                    "seed": run.seed,
+                    "steps": run.record["steps"],
+                    "wall_time_s": wall,
+                    "steps_per_s": None if not wall else run.record["steps"] / wall,
+                    "finished": run.record.get("finished", ""),
+                }
+            )
+    ctx.writer.csv("wall_times.csv", rows)
+    ctx.result["wall_times"] = rows
+    lines = []
+    for variant in ctx.variants:
+        for env in ctx.envs:
+            walls = [r["wall_time_s"] for r in rows if r["variant"] == variant and r["env"] == env and r["wall_time_s"]]
+            if walls:
+                each = ", ".join(f"{w:.0f}" for w in walls)
+                lines.append([ctx.labels[variant], env, len(walls), f"{np.mean(walls) / 60:.1f}", each])
+    if lines:
+        ctx.report += ["", "## Wall time per run", ""]
+        ctx.report += [
+            "Seconds from the start of the zoo process to its exit (`done.json`), evaluations included; runs of a "
+            "preset share the machine with the other workers, so compare variants of the same preset. Per-run values "
+            "are in `wall_times.csv`.",
+            "",
+        ]
+        ctx.report.append(markdown_table(["variant", "env", "runs", "mean minutes", "seconds per run"], lines))
+
+
+# ---------------------------------------------------------------------------------- the report's tables
+
+
+def final_returns_text(ctx: Context) -> None:
+    rows = []
+    for variant in ctx.variants:
+        row = [ctx.labels[variant]]
+        for env in ctx.envs:
+            values = [run.returns[-1] for run in ctx.group(variant=variant, env=env)]
+            row.append(f"{np.mean(values):.1f} +- {np.std(values):.1f} (n={len(values)})" if values else "-")
+        rows.append(row)
+    ctx.report += ["", "## Final evaluation return per env (raw, mean +- std over seeds)", ""]
+    ctx.report.append(markdown_table(["variant", *ctx.envs], rows))
+
+
+def aggregates_text(ctx: Context) -> None:
+    if not any(ctx.aggregates.values()):
+        return
+    early = {}
+    for env in ctx.norm_envs:
+        sample = next(row for row in ctx.score_rows if row["env"] == env)
+        early[env] = (sample["early_25_step"], sample["early_50_step"])
+    ctx.report += [
+        "",
+        "## Aggregates over tasks (normalised; rliable's metrics, 95% stratified-bootstrap CIs)",
+        "",
+        f"Tasks: {', '.join(ctx.norm_envs)}; runs per variant: the seeds finished on every task "
+        "(n below). Scores: `final` = last evaluation; `auc` = normalised area under the learning curve; "
+        "`early_25`/`early_50` = evaluation at "
+        + ", ".join(f"{env} {a}/{b} steps" for env, (a, b) in early.items())
+        + ". Optimality gap: mean shortfall below 1 (lower is better).",
+        "",
+    ]
+    for score in SCORES:
+        if not ctx.aggregates.get(score):
+            continue
+        rows = []
+        for variant in ctx.variants:
+            if variant in ctx.aggregates[score]:
+                stats = ctx.aggregates[score][variant]
+                rows.append([ctx.labels[variant], len(ctx.seeds_used[variant]), *(_fmt(*stats[name]) for name in STATISTICS)])
+        ctx.report += [f"### {score}", "", markdown_table(["variant", "n", *STATISTICS], rows), ""]
+    rows = []
+    for variant in ctx.variants:
+        row = [ctx.labels[variant]]
+        for env in ctx.norm_envs:
+            keys = [k for k in ctx.table if k[0] == variant and k[1] == env]
+            for score in ("early_25", "early_50", "auc", "final"):
+                row.append(_fmt(float(np.mean([ctx.table[k][score] for k in keys]))) if keys else "-")
+        rows.append(row)
+    header = ["variant"] + [f"{env} {s}" for env in ctx.norm_envs for s in ("early_25", "early_50", "auc", "final")]
+    ctx.report += ["### Per-env normalised scores (mean over seeds)", "", markdown_table(header, rows)]
+
+
+def probability_of_improvement_text(ctx: Context) -> None:
+    if not ctx.poi_rows:
+        return
+    ctx.report += ["", "## Probability of improvement of T4 over each baseline (95% CI)", ""]
+    ctx.report += [
+        "P(X > Y): probability that a random run of X scores above a random run of Y on a random task "
+        "(Mann-Whitney, averaged over tasks); 0.5 = no difference. A CI that contains 0.5 means the runs "
+        "cannot tell the two apart. The per-task columns are the point estimates on each task alone: a 0.5 "
+        "overall can be a win on one task and a loss on the other.",
+        "",
+    ]
+    rows = [
+        [row["score"], ctx.labels[row["x"]], ctx.labels[row["y"]], _fmt(row["p_x_better"], row["ci_low"], row["ci_high"])]
+        + [_fmt(row[f"p_{env}"]) for env in ctx.norm_envs]
+        for row in ctx.poi_rows
+    ]
+    ctx.report.append(markdown_table(["score", "X", "Y", "P(X > Y)", *[f"P on {env}" for env in ctx.norm_envs]], rows))
+    better = sum(row["ci_low"] > 0.5 for row in ctx.poi_rows)
+    worse = sum(row["ci_high"] < 0.5 for row in ctx.poi_rows)
+    ctx.report += [
+        "",
+        f"Of these {len(ctx.poi_rows)} comparisons, **{better}** have a CI entirely above 0.5 (T4 better), "
+        f"**{worse}** entirely below (T4 worse) and **{len(ctx.poi_rows) - better - worse}** contain 0.5 (the runs "
+        "cannot tell the two apart).",
+    ]
+
+
+def trace_text(ctx: Context) -> None:
+    if not ctx.trace_rows:
+        return
+    rows = []
+    for env in ctx.envs:
+        for variant in ctx.variants:
+            of = {
+                tag: [r for r in ctx.trace_rows if r["env"] == env and r["variant"] == variant and r["tag"] == tag]
+                for tag in TRACE_TAGS
+            }
+            length, p = of[TRACE_TAGS[0]], of[TRACE_TAGS[2]]
+            if length:
+                ends = [_fmt(length[0]["mean"]), _fmt(length[len(length) // 2]["mean"]), _fmt(length[-1]["mean"])]
+                rows.append([env, ctx.labels[variant], *ends, _fmt(p[0]["mean"]) + " -> " + _fmt(p[-1]["mean"]) if p else "-"])
+    header = ["env", "variant", "first interval", "middle", "last interval", "disagreement p (first -> last)"]
+    ctx.report += ["", "## Effective truncation length (train/trace_length)", "", markdown_table(header, rows)]
+
+
+def cap_ablation_text(ctx: Context) -> None:
+    if not ctx.ablation_rows:
+        return
+    rows = [
+        [
+            row["env"],
+            f"{row['backbone']}-{row['operator']}",
+            row["cap_length"],
+            row["n_seeds"],
+            _fmt(row["final"], row["final_ci_low"], row["final_ci_high"]),
+            _fmt(row["auc"], row["auc_ci_low"], row["auc_ci_high"]),
+            _fmt(row["early_50"], row["early_50_ci_low"], row["early_50_ci_high"]),
+        ]
+        for row in ctx.ablation_rows
+    ]
+    ctx.report += ["", "## Cap-length ablation (normalised, mean over seeds, 95% bootstrap CI)", ""]
+    ctx.report.append(markdown_table(["env", "operator", "K", "n", "final", "auc", "early_50"], rows))
+
+
+def analyze(
+    log_dir: str | Path,
+    out: str | Path,
+    preset: str | Sequence[str] | None = None,
+    reps: int = 2000,
+    random_episodes: int = 100,
+    command: str = "",
+    title: str | None = None,
+    random_scores: dict[str, float] | None = None,
+    notes: str | None = None,
+) -> dict[str, Any]:
+    """
+    Read every finished run under ``log_dir`` and write ``report.md``, CSVs and PNGs into ``out``.
+
+    :param preset: only runs of this preset (or of these presets; e.g. a cap ablation with its main runs)
+    :param random_scores: random returns of tasks outside Table 4 (default: measured, ``random_episodes`` episodes)
+    :param notes: Markdown inserted after the stamp (e.g. a reading of the numbers)
+    :return: the numbers of the report (``{"aggregates", "poi", "scores", "references", "ablation", ...}``)
+    """
+    out = Path(out)
+    writer = Writer(out, command or f"sb3_t4.experiments.analysis.analyze({str(log_dir)!r}, {str(out)!r})")
+    chosen = [preset] if isinstance(preset, str) else preset
+    runs = [run for run in load_runs(log_dir) if chosen is None or run.record.get("preset") in chosen]
+    ctx = Context(Path(log_dir), runs, writer, reps, report=[f"# {title or 'Benchmark report'}", ""])
+    ctx.report += [f"- {line}" for line in writer.stamp_lines]
+    if notes:
+        ctx.report += ["", notes.strip()]
+    ctx.result["runs"] = len(runs)
+    if not runs:
+        ctx.report += ["", f"No finished runs under `{log_dir}`."]
+        (out / "report.md").write_text("\n".join(ctx.report) + "\n")
+        return ctx.result
+    ctx.variants = ordered_variants(runs)
+    ctx.labels = {run.variant: run.label for run in runs}
+    ctx.envs = list(dict.fromkeys(run.env for run in runs))
+    ctx.colours = figures.colours(ctx.variants)
+
+    runs_section(ctx)
+    references_section(ctx, random_scores, random_episodes)
+    for section in (
+        scores_section,
+        learning_curves_section,
+        aggregates_section,
+        iqm_curve_section,
+        probability_of_improvement_section,
+        trace_section,
+        cap_ablation_section,
+    ):
+        section(ctx)
+    for text in (final_returns_text, aggregates_text, probability_of_improvement_text, trace_text, cap_ablation_text):
+        text(ctx)
+    wall_time_section(ctx)
+    ctx.report += ["", "## Files", ""] + [f"- `{name}`" for name in [*writer.files, "report.md"]]
+    (out / "report.md").write_text("\n".join(ctx.report) + "\n")
+    return ctx.result
