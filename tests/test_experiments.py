@@ -294,6 +294,30 @@ def test_wall_clock_curves_wall_times_and_an_ablation_across_presets(tmp_path):
     rows = {(r["operator"], r["cap_length"]): r for r in result["ablation"]}
     assert set(rows) == {("sb3_nstep", 3), ("sb3_nstep", 5)}
     assert rows[("sb3_nstep", 3)]["final"] == pytest.approx(0.3) and rows[("sb3_nstep", 5)]["early_50"] == pytest.approx(0.25)
+    assert rows[("sb3_nstep", 5)]["steps"] == 4000
+
+
+def test_cap_ablation_reads_every_k_at_the_shortest_budget(tmp_path):
+    root = tmp_path / "logs"
+    for seed in range(2):
+        fake_run(
+            root, "sac_n5", "sac", "Hopper-v5", seed, returns_of(0.5 * RAMP, HOPPER), config={"n_steps": 5}, preset="hopper"
+        )
+        short = fake_run(
+            root, "sac_n3", "sac", "Hopper-v5", seed, returns_of(0.3 * RAMP, HOPPER), config={"n_steps": 3}, preset="abl"
+        )
+        # the ablation run is 3000 steps long: its evaluations stop there
+        npz = next(short.glob("zoo/*/*/evaluations.npz"))
+        data = dict(np.load(npz))
+        np.savez(npz, timesteps=STEPS[:3], results=data["results"][:3], ep_lengths=data["ep_lengths"][:3])
+        record = json.loads((short / DONE).read_text())
+        (short / DONE).write_text(json.dumps(dict(record, steps=3000)))
+    result = analysis.analyze(root, tmp_path / "out", reps=100, command="budgets")
+    rows = {r["cap_length"]: r for r in result["ablation"]}
+    # K=5 read at 3000 steps: 0.5 * 0.75; its full-budget final (0.5) stays in the main tables
+    assert rows[5]["final"] == pytest.approx(0.375) and rows[3]["final"] == pytest.approx(0.225)
+    assert rows[5]["steps"] == rows[3]["steps"] == 3000
+    assert result["scores"][("sac_n5", "Hopper-v5", 0)]["final"] == pytest.approx(0.5)
 
 
 def test_analysis_accepts_a_subset(tmp_path):

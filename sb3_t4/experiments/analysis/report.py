@@ -497,21 +497,40 @@ def _ablation_groups(ctx: Context) -> dict[tuple[str, str, str], dict[int, list[
     return {key: dict(sorted(caps.items())) for key, caps in groups.items() if len(caps) >= 2}
 
 
+def truncated(run: Run, steps: int) -> Run:
+    """``run`` as if its budget were ``steps``: the evaluations at or before ``steps`` only."""
+    keep = run.timesteps <= steps
+    walls = None if run.wall_times is None else run.wall_times[keep]
+    record = dict(run.record, steps=int(steps))
+    return dataclasses.replace(run, record=record, timesteps=run.timesteps[keep], returns=run.returns[keep], wall_times=walls)
+
+
 def cap_ablation_section(ctx: Context) -> None:
-    """Score against the cap length K per method (the paper's Figure 1a), with SB3's own n_steps=K as a method."""
+    """
+    Score against the cap length K per method (the paper's Figure 1a), with SB3's own n_steps=K as a method. Every K
+    of an env is compared at the shortest budget among its runs (a longer run is read at that step).
+    """
     groups = _ablation_groups(ctx)
     curves: dict[tuple[str, str, str], list[tuple[int, np.ndarray, np.ndarray, int]]] = {}
+    budgets: dict[str, int] = {}
+    for (env, _, _), caps in groups.items():
+        steps = min(int(run.record["steps"]) for group in caps.values() for run in group)
+        budgets[env] = min(budgets.get(env, steps), steps)
     for (env, backbone, operator), caps in groups.items():
-        for cap, group in caps.items():
+        for cap, full in caps.items():
+            group = [truncated(run, budgets[env]) for run in full]
+            ref = ctx.references[env]
+            scores = [run_scores(run, ref["random"], ref["expert"]) for run in group]
             row: dict[str, Any] = {
                 "env": env,
                 "backbone": backbone,
                 "operator": operator,
                 "cap_length": cap,
                 "n_seeds": len(group),
+                "steps": budgets[env],
             }
             for score in ("final", "auc", "early_50"):
-                values = np.array([ctx.table[(r.variant, r.env, r.seed)][score] for r in group])
+                values = np.array([s[score] for s in scores])
                 mean, low, high = bootstrap_mean_ci(values, reps=ctx.reps)
                 row.update({score: float(mean), f"{score}_ci_low": float(low), f"{score}_ci_high": float(high)})
             ctx.ablation_rows.append(row)
@@ -677,6 +696,8 @@ def cap_ablation_text(ctx: Context) -> None:
     ]
     ctx.report += ["", "## Cap-length ablation (normalised, mean over seeds, 95% bootstrap CI)", ""]
     ctx.report.append(markdown_table(["env", "operator", "K", "n", "final", "auc", "early_50"], rows))
+    budgets = {row["env"]: row["steps"] for row in ctx.ablation_rows}
+    ctx.report += ["", "Every K compared at " + ", ".join(f"{env}: {steps} steps" for env, steps in budgets.items()) + "."]
 
 
 def analyze(
