@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_t4 import reporting
+
 HOPPER_OBS_SHAPE = (11,)
 HOPPER_ACT_SHAPE = (3,)
 LOG_PROB_DTYPE = np.float32  # the behaviour log-probability column of the requirement
@@ -117,46 +119,18 @@ def measure_rss(kind: str, variant: str, buffer_size: int, obs_dtype: np.dtype) 
 
 
 def versions() -> list[str]:
-    import gymnasium
-    import stable_baselines3
-    import torch
-
-    import sb3_t4
-
-    lines = [
-        f"Python {platform.python_version()}",
-        f"numpy {np.__version__}",
-        f"torch {torch.__version__}",
-        f"stable-baselines3 {stable_baselines3.__version__}",
-        f"gymnasium {gymnasium.__version__}",
+    return [
+        f"{name} {version}"
+        for name, version in reporting.versions(
+            ("numpy", "torch", "stable-baselines3", "gymnasium", "mujoco", "sb3_t4")
+        ).items()
     ]
-    try:
-        import mujoco
-
-        lines.append(f"mujoco {mujoco.__version__}")
-    except ImportError:
-        lines.append("mujoco not installed")
-    lines.append(f"sb3_t4 {sb3_t4.__version__}")
-    return lines
 
 
 def hardware() -> list[str]:
-    cpu = platform.processor() or "unknown CPU"
-    mem = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemTotal:"):
-                    mem = f"{int(line.split()[1]) / 1024**2:.1f} GiB"
-                    break
-    except OSError:
-        pass
-    return [f"{platform.platform()}", f"CPU: {cpu}, {os.cpu_count()} logical cores visible", f"RAM: {mem}"]
+    memory = reporting.memory_gib()
+    ram = "unknown" if memory is None else f"{memory:.1f} GiB"
+    return [platform.platform(), f"CPU: {reporting.cpu_model()}, {os.cpu_count()} logical cores visible", f"RAM: {ram}"]
 
 
 def mb(n: float) -> str:

@@ -26,7 +26,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -34,6 +33,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from sb3_t4.reporting import cpu_model, version_line
 
 HERE = Path(__file__).resolve().parent
 ENV_ID = "CartPole-v1"
@@ -85,28 +86,11 @@ def load(logs: Path, algo: str, seed: int) -> tuple[np.ndarray, np.ndarray, floa
 
 
 def versions() -> str:
-    import gymnasium
-    import rl_zoo3
-    import sb3_contrib
-    import stable_baselines3
-    import torch
-
-    import sb3_t4
-
-    return (
-        f"python {platform.python_version()}, torch {torch.__version__}, stable-baselines3 {stable_baselines3.__version__}, "
-        f"sb3-contrib {sb3_contrib.__version__}, rl_zoo3 {rl_zoo3.__version__}, gymnasium {gymnasium.__version__}, "
-        f"numpy {np.__version__}, sb3_t4 {sb3_t4.__version__}"
-    )
+    return version_line(("sb3_t4", "stable-baselines3", "sb3-contrib", "rl_zoo3", "torch", "gymnasium", "numpy"))
 
 
 def hardware() -> str:
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        model = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
-        model = platform.processor() or "unknown CPU"
-    return f"{model}, {os.cpu_count()} CPU(s), one torch thread per run, CPU only"
+    return f"{cpu_model()}, {os.cpu_count()} CPU(s), one torch thread per run, CPU only"
 
 
 def report(args: argparse.Namespace) -> None:

@@ -18,8 +18,8 @@ from __future__ import annotations
 import argparse
 import csv
 import multiprocessing as mp
+import os
 import platform
-import subprocess
 import sys
 import time
 import warnings
@@ -34,6 +34,7 @@ from stable_baselines3.common.logger import Logger
 
 import sb3_t4
 from sb3_t4 import SACMultiStep
+from sb3_t4.reporting import cpu_model
 
 ALGOS = ("SACMultiStep t4", "SB3 SAC")
 
@@ -98,15 +99,6 @@ def run(job: tuple[str, int, dict[str, Any]]) -> dict[str, Any]:
     return dict(algo=algo, seed=seed, evals=evals, trace=trace, wall_s=time.perf_counter() - start)
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown"
-    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
-    return f"{fields.get('Model name', 'unknown').strip()}, {fields.get('CPU(s)', '?').strip()} CPU(s) (lscpu)"
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="SACMultiStep t4 vs SB3 SAC on Pendulum-v1")
     parser.add_argument("--env", default="Pendulum-v1")
@@ -163,7 +155,8 @@ def main(argv: list[str] | None = None) -> None:
         "",
         f"- versions: python {platform.python_version()}, torch {th.__version__}, stable-baselines3 "
         f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
-        f"- hardware: {cpu_model()}; device cpu; {args.workers} runs in parallel, `torch.set_num_threads({args.threads})` "
+        f"- hardware: {cpu_model()}, {os.cpu_count()} CPU(s); "
+        f"device cpu; {args.workers} runs in parallel, `torch.set_num_threads({args.threads})` "
         "each; the machine was shared with other jobs",
         f"- both algorithms: `learning_rate={args.lr}`; SB3 SAC defaults otherwise: `MlpPolicy` "
         "(`net_arch=[256, 256]`, ReLU), `buffer_size=1_000_000`, `learning_starts=100`, `batch_size=256`, "

@@ -30,9 +30,9 @@ import contextlib
 import csv
 import functools
 import io
+import os
 import platform
 import random
-import subprocess
 import sys
 import time
 import warnings
@@ -51,6 +51,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 import sb3_t4
 from sb3_t4 import SACMultiStep, TD3MultiStep
+from sb3_t4.reporting import cpu_model
 
 OPERATOR_NAMES = ("one_step", "nstep", "pql", "retrace", "t4")
 #: Goals: maximum ratio (time per env step / SB3 backbone's with the same fused Adam), by backbone, row and batch size.
@@ -367,17 +368,6 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
 # ------------------------------------------------------------------------------ report
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown"
-    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
-    name = fields.get("Model name", "unknown").strip()
-    cpus = fields.get("CPU(s)", "?").strip()
-    return f"{name}, {cpus} CPU(s) (lscpu)"
-
-
 def write_report(configs: list[Config], args: argparse.Namespace, command: str, elapsed: float, profile_md: str) -> None:
     rows = []
     for config in configs:
@@ -445,7 +435,8 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         "",
         f"- versions: python {platform.python_version()}, torch {th.__version__}, stable-baselines3 "
         f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
-        f"- CPU: {cpu_model()}; `torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
+        f"- CPU: {cpu_model()}, {os.cpu_count()} CPU(s); "
+        f"`torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
         "device cpu; the machine was shared with other jobs during the run, so absolute speeds are noisy: "
         "read the ratios, each computed within one round",
         f"- env {args.env}; one gradient step per env step (`train_freq=1`, `gradient_steps=1`); "

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_t4.operators import discount_horizon
+from sb3_t4.reporting import cpu_model, markdown_table
 from sb3_t4.tabular.experiments import EnvSetup, LabConfig
 
 __all__ = ["environment_lines", "write_summary"]
@@ -42,25 +43,7 @@ def _n(x: Any, digits: int = 3) -> str:
 
 
 def _table(headers: list[str], rows: list[list[Any]]) -> str:
-    lines = ["| " + " | ".join(_escape(h) for h in headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
-    lines += ["| " + " | ".join(_escape(_n(v) if not isinstance(v, str) else v) for v in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-def _escape(text: str) -> str:
-    """Escape the pipes of a Markdown table cell."""
-    return text.replace("|", "\\|")
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    return markdown_table(headers, [[v if isinstance(v, str) else _n(v) for v in row] for row in rows])
 
 
 def environment_lines(blas_threads: str) -> list[str]:
@@ -75,7 +58,7 @@ def environment_lines(blas_threads: str) -> list[str]:
         f"- sb3_t4 {sb3_t4.__version__}, Python {platform.python_version()}, numpy {np.__version__}, "
         f"torch {torch.__version__}, gymnasium {gymnasium.__version__}, pandas {pd.__version__}, matplotlib "
         f"{matplotlib.__version__}",
-        f"- {platform.platform()}; CPU: {_cpu_model()}; {os.cpu_count()} logical cores visible; "
+        f"- {platform.platform()}; CPU: {cpu_model()}; {os.cpu_count()} logical cores visible; "
         f"BLAS threads: {blas_threads}; torch threads: {torch.get_num_threads()}; no GPU used",
     ]
 
