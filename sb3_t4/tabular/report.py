@@ -328,91 +328,99 @@ def _section_meeting(setups: list[EnvSetup], meeting: dict[str, list[dict[str, A
     return lines
 
 
+def _high_gamma_line(s: EnvSetup, frame: pd.DataFrame) -> str:
+    t4_high = frame[frame["operator"].isin(["t4[paper]", "t4[coupling]"]) & (frame["gamma"] >= 0.6)]
+    covered = sorted(
+        {f"`{r['pair']}` {r['operator']}" for _, r in t4_high[t4_high["conditions_hold"].astype(bool)].iterrows()}
+    )
+    return (
+        f"- {s.mdp.name}: configurations with gamma >= 0.6 where the conditions hold: "
+        + (", ".join(covered) if covered else "none")
+        + "."
+    )
+
+
+def _fixed_point_row(s: EnvSetup, frame: pd.DataFrame) -> list[Any]:
+    off_policy = frame[~frame["pair"].str.split(" -> ").map(lambda p: p[0] == p[1])]
+    fp = off_policy.groupby("operator")["fixed_point_rel_error"].agg(["min", "max"])
+    return [s.mdp.name] + [
+        f"{_n(fp.loc[o, 'min'])} / {_n(fp.loc[o, 'max'])}" if o in fp.index else "-"
+        for o in ("one_step", "nstep", "pql", "retrace", "t4[paper]", "t4[coupling]")
+    ]
+
+
+def _theorem_row(s: EnvSetup, frame: pd.DataFrame) -> list[Any]:
+    t4 = frame[frame["operator"].isin(["t4[paper]", "t4[coupling]", "t4[paper] Eq.6", "t4[coupling] Eq.6"])]
+    hold = t4[t4["conditions_hold"].astype(bool)]
+    fail = t4[~t4["conditions_hold"].astype(bool)]
+    return [
+        s.mdp.name,
+        len(t4),
+        len(hold),
+        int(hold["eta_bound_holds"].astype(bool).sum()),
+        float((hold["eta"] - hold["sup_modulus"]).min()) if len(hold) else math.nan,
+        float((hold["eta"] - hold["sup_modulus"])[hold["xi"] > 0].min()) if (hold["xi"] > 0).any() else math.nan,
+        int((fail["sup_modulus"] < 1).sum()),
+        int((fail["spectral_radius"] < 1).sum()),
+        int((fail["max_real_eigenvalue"] < 1).sum()),
+        len(fail),
+    ]
+
+
+def _key_rows(s: EnvSetup, frame: pd.DataFrame, config: LabConfig) -> list[list[Any]]:
+    rows = []
+    sub = frame[(frame["pair"] == f"{config.behaviour} -> {config.target}") & (frame["lambda"] == config.lambda_)]
+    for gamma in sorted({s.gamma, 0.99}):
+        for label in ("retrace", "t4[paper]", "t4[coupling]"):
+            part = sub[(sub["operator"] == label) & (sub["gamma"] == gamma)]
+            for cap in (2, 5, math.inf):
+                row = part[part["cap"] == cap]
+                if row.empty:
+                    continue
+                r = row.iloc[0]
+                rows.append(
+                    [
+                        s.mdp.name,
+                        label,
+                        gamma,
+                        cap,
+                        r["terms"],
+                        r.get("xi", math.nan),
+                        r.get("eta", math.nan),
+                        r.get("conditions_hold", "-") if label != "retrace" else "-",
+                        r["sup_modulus"],
+                        r["spectral_radius"],
+                        r["max_stable_step"],
+                    ]
+                )
+    return rows
+
+
+def _divergence_line(s: EnvSetup, frame: pd.DataFrame) -> str:
+    t4h = frame[frame["operator"].isin(["t4[paper]", "t4[coupling]"])]
+    unstable = t4h[t4h["spectral_radius"] >= 1.0]
+    if not len(unstable):
+        return f"- {s.mdp.name}: every T4 configuration has spectral radius < 1."
+    worst = unstable.loc[unstable["spectral_radius"].idxmax()]
+    damped = int((unstable["max_real_eigenvalue"] < 1).sum())
+    return (
+        f"- {s.mdp.name}: {len(unstable)} of {len(t4h)} T4 configurations (with the horizon) have spectral "
+        "radius >= 1, "
+        f"so Q <- R Q diverges from almost every start; the worst is `{worst['pair']}`, {worst['operator']}, gamma = "
+        f"{_n(worst['gamma'])}, lambda = {_n(worst['lambda'])}, K = {_n(worst['cap'])}: radius "
+        f"{_n(worst['spectral_radius'])}, "
+        f"sup modulus {_n(worst['sup_modulus'])}. In {damped} of them every eigenvalue has real part < 1, so a damped "
+        f"iteration Q <- Q + alpha (R Q - Q) still converges for small enough alpha (largest stable alpha over those: "
+        f"{_n(unstable['max_stable_step'].max())}, smallest: {_n(unstable['max_stable_step'].min())})."
+    )
+
+
 def _section_operators(setups: list[EnvSetup], operators: dict[str, pd.DataFrame], config: LabConfig) -> list[str]:
-    fp_rows = []
-    thm_rows = []
-    key_rows = []
-    divergent_lines = []
-    high_gamma_lines = []
-    main_pair = f"{config.behaviour} -> {config.target}"
-    for s in setups:
-        frame = operators[s.tag]
-        t4_high = frame[frame["operator"].isin(["t4[paper]", "t4[coupling]"]) & (frame["gamma"] >= 0.6)]
-        covered = sorted(
-            {f"`{r['pair']}` {r['operator']}" for _, r in t4_high[t4_high["conditions_hold"].astype(bool)].iterrows()}
-        )
-        high_gamma_lines.append(
-            f"- {s.mdp.name}: configurations with gamma >= 0.6 where the conditions hold: "
-            + (", ".join(covered) if covered else "none")
-            + "."
-        )
-        off_policy = frame[~frame["pair"].str.split(" -> ").map(lambda p: p[0] == p[1])]
-        fp = off_policy.groupby("operator")["fixed_point_rel_error"].agg(["min", "max"])
-        fp_rows.append(
-            [s.mdp.name]
-            + [
-                f"{_n(fp.loc[o, 'min'])} / {_n(fp.loc[o, 'max'])}" if o in fp.index else "-"
-                for o in ("one_step", "nstep", "pql", "retrace", "t4[paper]", "t4[coupling]")
-            ]
-        )
-        t4 = frame[frame["operator"].isin(["t4[paper]", "t4[coupling]", "t4[paper] Eq.6", "t4[coupling] Eq.6"])]
-        hold = t4[t4["conditions_hold"].astype(bool)]
-        fail = t4[~t4["conditions_hold"].astype(bool)]
-        thm_rows.append(
-            [
-                s.mdp.name,
-                len(t4),
-                len(hold),
-                int(hold["eta_bound_holds"].astype(bool).sum()),
-                float((hold["eta"] - hold["sup_modulus"]).min()) if len(hold) else math.nan,
-                float((hold["eta"] - hold["sup_modulus"])[hold["xi"] > 0].min()) if (hold["xi"] > 0).any() else math.nan,
-                int((fail["sup_modulus"] < 1).sum()),
-                int((fail["spectral_radius"] < 1).sum()),
-                int((fail["max_real_eigenvalue"] < 1).sum()),
-                len(fail),
-            ]
-        )
-        sub = frame[(frame["pair"] == main_pair) & (frame["lambda"] == config.lambda_)]
-        for gamma in sorted({s.gamma, 0.99}):
-            for label in ("retrace", "t4[paper]", "t4[coupling]"):
-                part = sub[(sub["operator"] == label) & (sub["gamma"] == gamma)]
-                for cap in (2, 5, math.inf):
-                    row = part[part["cap"] == cap]
-                    if row.empty:
-                        continue
-                    r = row.iloc[0]
-                    key_rows.append(
-                        [
-                            s.mdp.name,
-                            label,
-                            gamma,
-                            cap,
-                            r["terms"],
-                            r.get("xi", math.nan),
-                            r.get("eta", math.nan),
-                            r.get("conditions_hold", "-") if label != "retrace" else "-",
-                            r["sup_modulus"],
-                            r["spectral_radius"],
-                            r["max_stable_step"],
-                        ]
-                    )
-        t4h = frame[frame["operator"].isin(["t4[paper]", "t4[coupling]"])]
-        unstable = t4h[t4h["spectral_radius"] >= 1.0]
-        if len(unstable):
-            worst = unstable.loc[unstable["spectral_radius"].idxmax()]
-            damped = int((unstable["max_real_eigenvalue"] < 1).sum())
-            divergent_lines.append(
-                f"- {s.mdp.name}: {len(unstable)} of {len(t4h)} T4 configurations (with the horizon) have spectral "
-                "radius >= 1, "
-                f"so Q <- R Q diverges from almost every start; the worst is `{worst['pair']}`, {worst['operator']}, gamma = "
-                f"{_n(worst['gamma'])}, lambda = {_n(worst['lambda'])}, K = {_n(worst['cap'])}: radius "
-                f"{_n(worst['spectral_radius'])}, "
-                f"sup modulus {_n(worst['sup_modulus'])}. In {damped} of them every eigenvalue has real part < 1, so a damped "
-                f"iteration Q <- Q + alpha (R Q - Q) still converges for small enough alpha (largest stable alpha over those: "
-                f"{_n(unstable['max_stable_step'].max())}, smallest: {_n(unstable['max_stable_step'].min())})."
-            )
-        else:
-            divergent_lines.append(f"- {s.mdp.name}: every T4 configuration has spectral radius < 1.")
+    fp_rows = [_fixed_point_row(s, operators[s.tag]) for s in setups]
+    thm_rows = [_theorem_row(s, operators[s.tag]) for s in setups]
+    key_rows = [row for s in setups for row in _key_rows(s, operators[s.tag], config)]
+    high_gamma_lines = [_high_gamma_line(s, operators[s.tag]) for s in setups]
+    divergent_lines = [_divergence_line(s, operators[s.tag]) for s in setups]
     gammas = ", ".join(_n(g) for g in sorted(set(config.grid_gammas) | {config.gamma}))
     return [
         "## 4. Exact expected operators and Theorem 1",

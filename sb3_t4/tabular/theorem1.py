@@ -901,8 +901,19 @@ def markdown_section(
     :param seconds: total runtime
     :param radii: spectral radii of the instances where Eq. (8) holds and ``||M||_inf >= 1``
     """
-    config = result.config
     table = counts(result)
+    lines = _findings_lines(result, table, command, seconds, radii)
+    lines += _search_lines(result, table)
+    lines += _breakdown_lines(result, csv_rows)
+    lines += _example_lines(examples)
+    lines += _repaired_lines(table)
+    return "\n".join(lines) + "\n"
+
+
+def _findings_lines(
+    result: SearchResult, table: dict[str, dict[str, float]], command: str, seconds: float, radii: np.ndarray
+) -> list[str]:
+    config = result.config
     total = table["all"]
     violation = result.arrays["violation"]
     per_gamma = violation[:, :, :, config.kinds.index("state")].sum(axis=(0, 1, 2, 4)) if "state" in config.kinds else []
@@ -947,6 +958,13 @@ def markdown_section(
         "lets the violations through is the bound on Delta_lambda (Appendix E, paper line 1174), which drops the t = 1 "
         "term; with that term restored (`eta_corrected`) no instance of the search exceeds the bound.",
         "",
+    ]
+    return lines
+
+
+def _search_lines(result: SearchResult, table: dict[str, dict[str, float]]) -> list[str]:
+    config = result.config
+    lines = [
         "## The search",
         "",
         f"Random MDPs `random_mdp(S, A, seed, branching)` (continuing, so every state is reachable and d(s) needs no "
@@ -977,6 +995,13 @@ def markdown_section(
             f"({int(row['conditions_high'])}) | {int(row['not_contraction'])} | {_fmt(row['max_ratio'])} | "
             f"{_fmt(row['max_modulus'])} | {row['min_slack']:.2g} |"
         )
+    return lines
+
+
+def _breakdown_lines(result: SearchResult, csv_rows: int) -> list[str]:
+    config = result.config
+    violation = result.arrays["violation"]
+    lines: list[str] = []
     conditions = result.arrays["conditions"]
     large = conditions & (result.modulus >= 1.0)
     lines += [
@@ -1015,6 +1040,12 @@ def markdown_section(
         "||M|| / eta under Eq. (8), a violation whenever `violations > 0`: `n_states`, `n_actions`, `seed`, "
         "`branching` (empty = dense), `lambda`, `xi`, `xi_bar` = max_s sum_a beta(a|s) p(s, a), `lambda_max` of Eq. (8), "
         "`eta` (Eq. 10), `modulus` = ||M||_inf, `ratio`, and the repaired bounds `eta_corrected`, `eta_exact`.",
+    ]
+    return lines
+
+
+def _example_lines(examples: list[Example]) -> list[str]:
+    lines = [
         "",
         "## Examples, rechecked independently",
         "",
@@ -1061,6 +1092,11 @@ def markdown_section(
             f"p[s, a]     = {_matrix(a['p'])}",
             "```",
         ]
+    return lines
+
+
+def _repaired_lines(table: dict[str, dict[str, float]]) -> list[str]:
+    lines: list[str] = []
     lines += [
         "",
         "## Repaired bounds",
@@ -1088,7 +1124,7 @@ def markdown_section(
     for key, value in values.items():
         analysis = analysis.replace(f"@{key}@", value)
     lines += ["", analysis.rstrip()]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def write_outputs(out: Path, config: SearchConfig, command: str) -> tuple[Path, Path, SearchResult, list[Example]]:
