@@ -368,6 +368,53 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
 # ------------------------------------------------------------------------------ report
 
 
+def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list[str]:
+    """The report's title, command, versions, hardware and the protocol of the measurement."""
+    return [
+        "# Speed: multi-step SAC / TD3 against SB3's SAC / TD3",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"- versions: python {platform.python_version()}, torch {th.__version__}, stable-baselines3 "
+        f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
+        f"- CPU: {cpu_model()}, {os.cpu_count()} CPU(s); "
+        f"`torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
+        "device cpu; the machine was shared with other jobs during the run, so absolute speeds are noisy: "
+        "read the ratios, each computed within one round",
+        f"- env {args.env}; one gradient step per env step (`train_freq=1`, `gradient_steps=1`); "
+        "`net_arch=[256, 256]` for actor and critics of every row (SB3's default MLP for SAC; SB3's TD3 default is "
+        "[400, 300], replaced by [256, 256] so that both backbones match the paper's networks); "
+        f"K = `cap_length` = {args.cap_length}, `lambda_` = {args.lambda_}; TD3 (all TD3 rows) with "
+        f"`NormalActionNoise(0, {args.td3_noise})`; SB3 defaults otherwise (SAC lr 3e-4, automatic entropy; TD3 lr 1e-3, "
+        f"policy_delay 2; gamma 0.99, tau 0.005), `buffer_size={args.buffer_size}`, seed {args.seed}",
+        f"- protocol: each model first collects `learning_starts={args.learning_starts}` uniformly random steps "
+        f"(untimed), then per repeat `learn({args.steps}, reset_num_timesteps=False)` is timed (env steps/s, includes "
+        f"acting, env stepping, storing, and for the multi-step classes computing log beta of every action) and then "
+        f"`train({args.train_steps}, batch_size)` called directly (gradient steps only); {args.repeats} rounds per "
+        "backbone and batch size; a round runs SB3's backbone first, the other configurations in a freshly shuffled "
+        "order, and the backbone again last; each ratio is the row's time per step over the mean of the two bracketing "
+        "backbone runs of the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
+        "(quartiles of the within-round ratios in brackets)",
+        "- optimizers: every SB3 row named *fused Adam* gets `optimizer_kwargs=dict(fused=True)` through "
+        "`policy_kwargs`; the multi-step rows use their default, which is the same fused Adam (torch's fused "
+        "implementation of the same update); *SB3 (default Adam)* is SB3 as a user gets it (torch's default Adam)",
+        "- ratio (same optimizer) = time per step of the row / time per step of SB3 SAC (or TD3) with the fused Adam at "
+        "the same batch size (a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s); ratio (default vs "
+        "default) = time per env step of the row / SB3's class with its own defaults in the same round",
+        "- goals: one_step <= 1.03 and nstep <= 1.05 (SAC and TD3, both sizes); SAC pql <= 1.3, retrace and t4 <= 1.45 "
+        "at batch 100 and <= 1.7 at 256; TD3 retrace and t4 <= 1.6 at batch 100 and <= 1.9 at 256 (t4 coupling held "
+        "to t4's goal; no goal for TD3 pql); default against default at batch 100: SACMultiStep t4 <= 1.15, "
+        'TD3MultiStep t4 <= 1.35; non-train time per env step at most 0.1 ms above SB3\'s (fused) row. "goal met" is '
+        "given for the env-steps ratio and for the gradient-step ratio",
+        "- non-train ms/env step: median learn time per env step minus median train time per gradient step (acting, "
+        "env stepping, storing, logging); a difference of medians, so noisy (it can even come out negative)",
+        "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
+        "(coef: `train/trace_coef`, p: `train/disagreement`, T4 only)",
+        f"- total wall time of the run: {elapsed / 60:.1f} min",
+        "",
+    ]
+
+
 def write_report(configs: list[Config], args: argparse.Namespace, command: str, elapsed: float, profile_md: str) -> None:
     rows = []
     for config in configs:
@@ -428,49 +475,7 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
     def yes_no(x: bool | None) -> str:
         return "" if x is None else ("yes" if x else "**no**")
 
-    md = [
-        "# Speed: multi-step SAC / TD3 against SB3's SAC / TD3",
-        "",
-        f"Command: `{command}`",
-        "",
-        f"- versions: python {platform.python_version()}, torch {th.__version__}, stable-baselines3 "
-        f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
-        f"- CPU: {cpu_model()}, {os.cpu_count()} CPU(s); "
-        f"`torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
-        "device cpu; the machine was shared with other jobs during the run, so absolute speeds are noisy: "
-        "read the ratios, each computed within one round",
-        f"- env {args.env}; one gradient step per env step (`train_freq=1`, `gradient_steps=1`); "
-        "`net_arch=[256, 256]` for actor and critics of every row (SB3's default MLP for SAC; SB3's TD3 default is "
-        "[400, 300], replaced by [256, 256] so that both backbones match the paper's networks); "
-        f"K = `cap_length` = {args.cap_length}, `lambda_` = {args.lambda_}; TD3 (all TD3 rows) with "
-        f"`NormalActionNoise(0, {args.td3_noise})`; SB3 defaults otherwise (SAC lr 3e-4, automatic entropy; TD3 lr 1e-3, "
-        f"policy_delay 2; gamma 0.99, tau 0.005), `buffer_size={args.buffer_size}`, seed {args.seed}",
-        f"- protocol: each model first collects `learning_starts={args.learning_starts}` uniformly random steps "
-        f"(untimed), then per repeat `learn({args.steps}, reset_num_timesteps=False)` is timed (env steps/s, includes "
-        f"acting, env stepping, storing, and for the multi-step classes computing log beta of every action) and then "
-        f"`train({args.train_steps}, batch_size)` called directly (gradient steps only); {args.repeats} rounds per "
-        "backbone and batch size; a round runs SB3's backbone first, the other configurations in a freshly shuffled "
-        "order, and the backbone again last; each ratio is the row's time per step over the mean of the two bracketing "
-        "backbone runs of the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
-        "(quartiles of the within-round ratios in brackets)",
-        "- optimizers: every SB3 row named *fused Adam* gets `optimizer_kwargs=dict(fused=True)` through "
-        "`policy_kwargs`; the multi-step rows use their default, which is the same fused Adam (torch's fused "
-        "implementation of the same update); *SB3 (default Adam)* is SB3 as a user gets it (torch's default Adam)",
-        "- ratio (same optimizer) = time per step of the row / time per step of SB3 SAC (or TD3) with the fused Adam at "
-        "the same batch size (a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s); ratio (default vs "
-        "default) = time per env step of the row / SB3's class with its own defaults in the same round",
-        "- goals: one_step <= 1.03 and nstep <= 1.05 (SAC and TD3, both sizes); SAC pql <= 1.3, retrace and t4 <= 1.45 "
-        "at batch 100 and <= 1.7 at 256; TD3 retrace and t4 <= 1.6 at batch 100 and <= 1.9 at 256 (t4 coupling held "
-        "to t4's goal; no goal for TD3 pql); default against default at batch 100: SACMultiStep t4 <= 1.15, "
-        'TD3MultiStep t4 <= 1.35; non-train time per env step at most 0.1 ms above SB3\'s (fused) row. "goal met" is '
-        "given for the env-steps ratio and for the gradient-step ratio",
-        "- non-train ms/env step: median learn time per env step minus median train time per gradient step (acting, "
-        "env stepping, storing, logging); a difference of medians, so noisy (it can even come out negative)",
-        "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
-        "(coef: `train/trace_coef`, p: `train/disagreement`, T4 only)",
-        f"- total wall time of the run: {elapsed / 60:.1f} min",
-        "",
-    ]
+    md = header_lines(args, command, elapsed)
     for algo in args.algos:
         for batch_size in args.batch_sizes:
             group = [r for r in rows if r["algo"] == algo and r["batch_size"] == batch_size]
