@@ -4,6 +4,8 @@ Benchmarks of sb3_t4 through RL Zoo: run a preset, then analyse its logs.
     python -m sb3_t4.experiments run --preset quick --n-jobs 2            # resumable: finished runs are skipped
     python -m sb3_t4.experiments analyze --log-dir logs/benchmark/quick --out benchmarks/quick
     python -m sb3_t4.experiments list                                     # presets, run counts, estimated cost
+    python -m sb3_t4.experiments run --preset paper --backend ray --address auto     # or --backend slurm
+    python -m sb3_t4.experiments tune --algo sac_t4 --env Hopper-v5 --workers 8 --n-trials 10 --steps 100000
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import signal
 import sys
 from pathlib import Path
 
+from sb3_t4.experiments.backends import BackendError, add_backend_arguments, backend_from_arguments
 from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
 
 
@@ -46,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--params", nargs="+", type=_param, default=[], help="extra -params KEY:VALUE for every run")
     run.add_argument("--progress-interval", type=float, default=15.0, help="seconds between progress lines")
     run.add_argument("--dry-run", action="store_true", help="print the zoo commands, run nothing")
+    add_backend_arguments(run)
 
     analyze = commands.add_parser("analyze", help="report, CSVs and PNGs from the run folders (any subset)")
     analyze.add_argument("--log-dir", default="logs/benchmark", help="a folder holding run folders (searched recursively)")
@@ -57,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     analyze.add_argument("--notes", type=Path, help="a Markdown file inserted at the top of the report")
 
     commands.add_parser("list", help="the presets, their run counts and estimated CPU cost")
+
+    from sb3_t4.experiments import tune
+
+    tune.add_arguments(commands.add_parser("tune", help="zoo -optimize workers sharing one Optuna study (local, Ray, Slurm)"))
 
     args = parser.parse_args(argv)
     command_line = "python -m sb3_t4.experiments " + " ".join(shlex.quote(arg) for arg in argv)
@@ -80,12 +88,23 @@ def main(argv: list[str] | None = None) -> int:
         )
         signal.signal(signal.SIGTERM, _sigterm)
         try:
+            backend = backend_from_arguments(args, n_jobs=args.n_jobs)
             result = run_preset(
-                preset, args.log_dir, n_jobs=args.n_jobs, progress_interval=args.progress_interval, dry_run=args.dry_run
+                preset,
+                args.log_dir,
+                progress_interval=args.progress_interval,
+                dry_run=args.dry_run,
+                backend=backend,
             )
+        except BackendError as error:
+            print(f"{parser.prog} run: error: {error}", file=sys.stderr)
+            return 2
         except KeyboardInterrupt:
             return 130
         return 1 if result["failed"] else 0
+    if args.command == "tune":
+        signal.signal(signal.SIGTERM, _sigterm)
+        return tune.main(args)
     from sb3_t4.experiments.analysis import analyze as run_analysis
 
     run_analysis(

@@ -1,0 +1,389 @@
+"""
+Distributed tuning: ``--workers`` RL Zoo ``-optimize`` workers sharing one Optuna study, on this machine, on Ray or on
+Slurm (the backends of :mod:`sb3_t4.experiments.backends`)::
+
+    python -m sb3_t4.experiments tune --algo sac_t4 --env Hopper-v5 --workers 8 --n-trials 10 --steps 100000 --backend ray
+
+The study is created once, by the driver, then every worker runs ``python -m rl_zoo3.train -optimize`` on it with its
+own ``--seed`` (the zoo seeds its Optuna sampler with it) in ``<log-dir>/<study>/worker_<i>/`` (``train.log``, the zoo's
+report CSV). ``--n-trials`` counts per worker; ``--max-total-trials`` caps the whole study (the zoo counts running,
+complete and pruned trials). Without ``--storage`` the study is an Optuna journal file,
+``<log-dir>/<study>/study.log``, which needs no database; on several machines it must be on a shared filesystem (or
+pass an RDB URL such as ``postgresql://...``).
+
+When the workers are done the driver prints the best trial, its parameters and the command that retrains it with the
+zoo's ``--trial-id``. The zoo ignores ``--trial-id 0`` (it tests the id for truth), so a study created here starts with
+one placeholder trial (state FAIL, user attribute ``placeholder``) that takes number 0: every real trial has an id the
+zoo accepts. For a best trial 0 of a study made elsewhere, the printed command passes its parameters with ``-params``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sb3_t4.experiments.backends import (
+    BackendError,
+    SlurmBackend,
+    add_backend_arguments,
+    backend_from_arguments,
+    connect_ray,
+    parse_slurm_time,
+    run_command,
+)
+
+__all__ = ["add_arguments", "main", "open_storage", "retrain_command", "tune", "worker_arguments"]
+
+#: The user attribute of the placeholder trial 0.
+PLACEHOLDER = "placeholder"
+
+
+def _param(text: str) -> tuple[str, str]:
+    if ":" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY:VALUE (as RL Zoo's -params), got {text!r}")
+    key, value = text.split(":", 1)
+    return key, value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``tune`` subcommand's options."""
+    parser.add_argument("--algo", required=True, help="RL Zoo --algo (sac_t4, td3_pql, ...)")
+    parser.add_argument("--env", required=True, help="Gymnasium id")
+    parser.add_argument("--workers", type=int, default=1, help="zoo -optimize workers sharing the study")
+    parser.add_argument("--n-trials", type=int, default=10, help="trials per worker (the zoo's --n-trials)")
+    parser.add_argument("--steps", type=int, required=True, help="env steps per trial (the zoo's -n)")
+    parser.add_argument("--max-total-trials", type=int, help="cap on the trials of the whole study")
+    parser.add_argument("--storage", help="Optuna storage URL or a .log journal path (default: <log-dir>/<study>/study.log)")
+    parser.add_argument("--study-name", help="default: <algo>-<env>")
+    parser.add_argument("--log-dir", default="logs/tune", help="root of the study folders (default: logs/tune)")
+    parser.add_argument("--seed", type=int, default=1, help="worker i (from 0) seeds its sampler with SEED + i (default 1)")
+    parser.add_argument("--sampler", default="tpe", choices=["random", "tpe"], help="the zoo's --sampler")
+    parser.add_argument("--pruner", default="median", choices=["halving", "median", "none"], help="the zoo's --pruner")
+    parser.add_argument("--n-startup-trials", type=int, help="the zoo's --n-startup-trials (per worker)")
+    parser.add_argument("--n-evaluations", type=int, help="the zoo's --n-evaluations (per trial)")
+    parser.add_argument("--eval-episodes", type=int, help="the zoo's --eval-episodes (per evaluation)")
+    parser.add_argument("--params", nargs="+", type=_param, default=[], help="-params KEY:VALUE for every trial")
+    parser.add_argument("--progress-interval", type=float, default=15.0, help="seconds between progress lines")
+    add_backend_arguments(parser)
+
+
+def _absolute_storage(storage: str) -> str:
+    """A storage every worker reads the same whatever its working directory: journal paths and SQLite files made absolute."""
+    if storage.endswith(".log") and "://" not in storage:
+        return str(Path(storage).expanduser().resolve())
+    prefix = "sqlite:///"
+    if storage.startswith(prefix) and not storage.startswith(prefix + "/"):
+        return prefix + str(Path(storage[len(prefix) :]).resolve())
+    return storage
+
+
+def open_storage(storage: str) -> Any:
+    """What Optuna takes for ``storage``: a journal file storage for a path ending in ``.log`` (as the zoo reads it), else
+    the URL."""
+    optuna = require_optuna()
+    if storage.endswith(".log"):
+        from optuna.storages.journal import JournalFileBackend
+
+        Path(storage).parent.mkdir(parents=True, exist_ok=True)
+        return optuna.storages.JournalStorage(JournalFileBackend(storage))
+    return storage
+
+
+def require_optuna() -> Any:
+    try:
+        import optuna
+    except ImportError:
+        raise BackendError("tune needs Optuna, which is not installed: pip install optuna (the zoo extra)") from None
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return optuna
+
+
+def create_study(storage: str, study_name: str) -> Any:
+    """Create the study once (or load it), with the placeholder trial 0 when it is new."""
+    optuna = require_optuna()
+    study = optuna.create_study(
+        storage=open_storage(storage), study_name=study_name, direction="maximize", load_if_exists=True
+    )
+    if not study.trials:
+        study.add_trial(
+            optuna.trial.create_trial(
+                state=optuna.trial.TrialState.FAIL,
+                user_attrs={PLACEHOLDER: "takes number 0, which the zoo's --trial-id ignores"},
+            )
+        )
+    return study
+
+
+def worker_arguments(args: argparse.Namespace, storage: str, study_name: str, seed: int) -> list[str]:
+    """The arguments after ``python`` of one worker: the zoo's ``-optimize`` on the shared study, one thread."""
+    arguments = ["-m", "rl_zoo3.train", "--algo", args.algo, "--env", args.env, "-optimize", "-n", str(args.steps)]
+    arguments += ["--n-trials", str(args.n_trials), "--storage", storage, "--study-name", study_name, "--seed", str(seed)]
+    arguments += ["-f", ".", "--no-optim-plots", "--num-threads", "1", "--n-jobs", "1"]
+    arguments += ["--sampler", args.sampler, "--pruner", args.pruner]
+    for flag, value in (
+        ("--max-total-trials", args.max_total_trials),
+        ("--n-startup-trials", args.n_startup_trials),
+        ("--n-evaluations", args.n_evaluations),
+        ("--eval-episodes", args.eval_episodes),
+    ):
+        if value is not None:
+            arguments += [flag, str(value)]
+    if args.params:
+        arguments += ["-params", *(f"{key}:{value}" for key, value in args.params)]
+    return arguments
+
+
+def _render(value: Any) -> str:
+    """A hyperparameter as the Python expression that the zoo's ``-params`` evaluates (``nn`` is torch.nn there)."""
+    if isinstance(value, type):
+        return f"nn.{value.__name__}" if value.__module__.startswith("torch.nn") else value.__name__
+    if isinstance(value, dict):
+        return "dict(" + ",".join(f"{key}={_render(item)}" for key, item in value.items()) + ")"
+    if isinstance(value, list | tuple):
+        items = ",".join(_render(item) for item in value)
+        return f"[{items}]" if isinstance(value, list) else f"({items}{',' if len(value) == 1 else ''})"
+    return repr(value)
+
+
+def retrain_command(
+    algo: str, env: str, storage: str, study_name: str, trial: Any, params: list[tuple[str, str]] = ()
+) -> list[str]:
+    """
+    The zoo command that retrains ``trial`` (its own budget from the YAML; add ``-n`` for another): ``--trial-id`` for a
+    trial number the zoo accepts (1 and up), the trial's converted hyperparameters as ``-params`` for trial 0.
+    """
+    command = ["python", "-m", "rl_zoo3.train", "--algo", algo, "--env", env]
+    extra = [f"{key}:{value}" for key, value in params]
+    if trial.number > 0:
+        command += ["--storage", storage, "--study-name", study_name, "--trial-id", str(trial.number)]
+    else:
+        import sb3_t4.zoo
+
+        sb3_t4.zoo.register()
+        from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER
+
+        converted = HYPERPARAMS_CONVERTER[algo](dict(trial.params))
+        extra = [f"{key}:{_render(value)}" for key, value in converted.items()] + extra
+    if extra:
+        command += ["-params", *extra]
+    return command
+
+
+# ---------------------------------------------------------------------------------- the workers on each backend
+
+
+class _LocalWorkers:
+    def __init__(self, runs: list[tuple[list[str], Path]]):
+        self.processes = []
+        for arguments, folder in runs:
+            folder.mkdir(parents=True, exist_ok=True)
+            log = open(folder / "train.log", "w")
+            command = [sys.executable, *arguments]
+            log.write("$ " + " ".join(command) + "\n")
+            log.flush()
+            env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+            process = subprocess.Popen(
+                command, cwd=folder, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+            )
+            log.close()
+            self.processes.append(process)
+
+    def poll(self) -> list[int | None]:
+        return [process.poll() for process in self.processes]
+
+    def cancel(self) -> None:
+        for process in self.processes:
+            if process.poll() is None:
+                try:
+                    os.killpg(process.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                process.wait()
+
+    def close(self) -> None:
+        return None
+
+
+class _RayWorkers:
+    def __init__(self, runs: list[tuple[list[str], Path]], args: argparse.Namespace, say: Callable[[str], None]):
+        cpus = args.cpus_per_run or 1
+        self.owns = connect_ray(args.address, len(runs) * cpus, say)
+        import ray
+
+        task = ray.remote(run_command).options(num_cpus=cpus, max_retries=2 if args.retries is None else args.retries)
+        self.refs = [task.remote(arguments, str(folder), {}) for arguments, folder in runs]
+        self.codes: dict[int, int] = {}
+
+    def poll(self) -> list[int | None]:
+        import ray
+
+        for index, ref in enumerate(self.refs):
+            if index in self.codes:
+                continue
+            ready, _ = ray.wait([ref], timeout=0)
+            if ready:
+                try:
+                    self.codes[index] = ray.get(ref)
+                except ray.exceptions.RayError:
+                    self.codes[index] = -1
+        return [self.codes.get(index) for index in range(len(self.refs))]
+
+    def cancel(self) -> None:
+        import ray
+
+        for ref in self.refs:
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:
+                pass
+
+    def close(self) -> None:
+        import ray
+
+        if self.owns and ray.is_initialized():
+            ray.shutdown()
+
+
+class _SlurmWorkers:
+    def __init__(
+        self,
+        runs: list[tuple[list[str], Path]],
+        args: argparse.Namespace,
+        log_dir: Path,
+        name: str,
+        say: Callable[[str], None],
+    ):
+        if args.slurm_time is None:
+            raise BackendError("tune --backend slurm needs --slurm-time: a worker runs --n-trials trials of --steps steps")
+        backend = backend_from_arguments(args, n_jobs=len(runs))
+        assert isinstance(backend, SlurmBackend)
+        backend.open(log_dir, {}, say)
+        self.backend = backend
+        backend.executor.update_parameters(**backend.parameters(name, parse_slurm_time(args.slurm_time)))
+        with backend.executor.batch():
+            self.jobs = [backend.executor.submit(run_command, arguments, str(folder), {}) for arguments, folder in runs]
+        say(f"submitted {len(self.jobs)} array task(s) as job {self.jobs[0].job_id.split('_')[0]}")
+
+    def poll(self) -> list[int | None]:
+        codes: list[int | None] = []
+        for job in self.jobs:
+            if not job.done():
+                codes.append(None)
+                continue
+            try:
+                codes.append(int(job.result()))
+            except Exception:  # ended without a result, or an error in the job
+                codes.append(-1)
+        return codes
+
+    def cancel(self) -> None:
+        self.backend.jobs = {job: None for job in self.jobs}
+        self.backend.cancel()
+
+    def close(self) -> None:
+        return None
+
+
+# ---------------------------------------------------------------------------------- driver
+
+
+def _counts(study: Any) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for trial in study.get_trials(deepcopy=False):
+        if PLACEHOLDER in trial.user_attrs:
+            continue
+        counts[trial.state.name] = counts.get(trial.state.name, 0) + 1
+    return counts
+
+
+def _format_counts(counts: dict[str, int]) -> str:
+    names = ("COMPLETE", "PRUNED", "RUNNING", "FAIL")
+    return ", ".join(f"{counts.get(name, 0)} {name.lower()}" for name in names)
+
+
+def tune(args: argparse.Namespace, stream: Any = None) -> int:
+    """Run the ``tune`` subcommand (see the module docstring); 0 when every worker succeeded and a trial completed."""
+    stream = stream or sys.stdout
+
+    def say(text: str) -> None:
+        print(f"[tune] {text}", file=stream, flush=True)
+
+    for flag, value in (("--workers", args.workers), ("--n-trials", args.n_trials), ("--steps", args.steps)):
+        if value < 1:
+            raise BackendError(f"{flag} must be at least 1, got {value}")
+    for flag, given in (("--shared-log-dir", args.shared_log_dir), ("--scratch-dir", args.scratch_dir)):
+        if given:
+            raise BackendError(f"{flag} is an option of run, not of tune (the workers write under --log-dir)")
+    backend_from_arguments(args, n_jobs=args.workers)  # the option checks (Slurm's own happen again below)
+    study_name = args.study_name or f"{args.algo}-{args.env}"
+    log_dir = Path(args.log_dir).resolve() / study_name
+    storage = _absolute_storage(args.storage or str(log_dir / "study.log"))
+    study = create_study(storage, study_name)
+    seeds = [args.seed + index for index in range(args.workers)]
+    runs = [(worker_arguments(args, storage, study_name, seed), log_dir / f"worker_{i}") for i, seed in enumerate(seeds)]
+    say(
+        f"study {study_name} in {storage}: {_format_counts(_counts(study))} before; {args.workers} worker(s) x "
+        f"{args.n_trials} trial(s) of {args.steps} steps on the {args.backend} backend, seeds {seeds[0]}..{seeds[-1]}"
+    )
+    start, last = time.time(), 0.0
+    if args.backend == "ray":
+        workers: Any = _RayWorkers(runs, args, say)
+    elif args.backend == "slurm":
+        workers = _SlurmWorkers(runs, args, log_dir, f"sb3_t4_tune_{study_name}", say)
+    else:
+        workers = _LocalWorkers(runs)
+    try:
+        while True:
+            codes = workers.poll()
+            now = time.time()
+            finished = all(code is not None for code in codes)
+            if finished or now - last >= args.progress_interval:
+                last = now
+                running = sum(code is None for code in codes)
+                say(
+                    f"workers {len(codes) - running}/{len(codes)} done, trials: {_format_counts(_counts(study))}, "
+                    f"elapsed {time.strftime('%H:%M:%S', time.gmtime(now - start))}"
+                )
+            if finished:
+                break
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        say("interrupted: stopping the workers (the study keeps the trials that ended)")
+        workers.cancel()
+        raise
+    finally:
+        workers.close()
+    failed = [index for index, code in enumerate(codes) if code != 0]
+    for index in failed:
+        say(f"worker {index} FAILED (exit {codes[index]}, see {runs[index][1] / 'train.log'})")
+    study = require_optuna().load_study(storage=open_storage(storage), study_name=study_name)
+    try:
+        best = study.best_trial
+    except ValueError:
+        say("no trial completed")
+        return 1
+    say(f"best trial {best.number}: value {best.value}")
+    for key, value in best.params.items():
+        say(f"    {key}: {value}")
+    command = retrain_command(args.algo, args.env, storage, study_name, best, list(args.params))
+    say("retrain it: " + " ".join(shlex.quote(part) for part in command))
+    return 1 if failed else 0
+
+
+def main(args: argparse.Namespace) -> int:
+    """The ``tune`` subcommand, with its errors as one line and an interruption as exit status 130."""
+    try:
+        return tune(args)
+    except BackendError as error:
+        print(f"python -m sb3_t4.experiments tune: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
