@@ -3,15 +3,17 @@
 from typing import Any
 
 from sb3_t4.algorithms import DQNMultiStep, SACMultiStep, TD3MultiStep
-from sb3_t4.buffers import SequenceReplayBuffer, SequenceSamples
+from sb3_t4.buffers import DictObs, SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import OPERATORS, TraceOperator, make_operator, register_operator
 from sb3_t4.version import __version__
 
 __all__ = [
     "OPERATORS",
     "DQNMultiStep",
+    "DictObs",
     "QRDQNMultiStep",
     "SACMultiStep",
+    "SequenceDictReplayBuffer",
     "SequenceReplayBuffer",
     "SequenceSamples",
     "TD3MultiStep",

@@ -1,26 +1,75 @@
-"""Replay buffer that stores each transition once and samples contiguous segments."""
+"""Replay buffers that store each transition once and sample contiguous segments (Box and Dict observations)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
+
+__all__ = ["DictObs", "SequenceDictReplayBuffer", "SequenceReplayBuffer", "SequenceSamples"]
+
+
+class DictObs(dict):
+    """
+    Dict observations of a batch, ``key -> tensor``, every tensor with the same leading batch dimensions, indexed like
+    one tensor so that code written for Box observations also works for Dict ones:
+
+    - a ``str`` index is a key and returns that tensor (SB3's ``MultiInputPolicy`` reads the dict as it is);
+    - any other index (a boolean mask, an integer, a slice, a tuple of them) is applied to every tensor:
+      ``obs[mask]``, ``obs[:, 0]`` return a :class:`DictObs`;
+    - ``torch.cat`` of a sequence of them concatenates key by key (``dim`` >= 0, one of the batch dimensions).
+
+    Keys are strings, as SB3 requires of Dict observation spaces.
+    """
+
+    def __getitem__(self, index: Any) -> Any:
+        if isinstance(index, str):
+            return super().__getitem__(index)
+        return DictObs({key: value[index] for key, value in self.items()})
+
+    def to(self, *args: Any, **kwargs: Any) -> DictObs:
+        """``Tensor.to`` applied to every tensor (device and/or dtype)."""
+        return DictObs({key: value.to(*args, **kwargs) for key, value in self.items()})
+
+    @classmethod
+    def __torch_function__(
+        cls, func: Callable[..., Any], types: Any, args: Sequence[Any] = (), kwargs: Mapping[str, Any] | None = None
+    ) -> Any:
+        if func is th.cat:
+            return _cat_dict_obs(*args, **(kwargs or {}))
+        return NotImplemented
+
+
+def _cat_dict_obs(tensors: Sequence[DictObs], dim: int = 0) -> DictObs:
+    if not isinstance(dim, int) or dim < 0:
+        raise ValueError(f"torch.cat of DictObs concatenates along a batch dimension (an int >= 0), got dim={dim!r}")
+    keys = set(tensors[0])
+    for part in tensors:
+        if not isinstance(part, DictObs) or set(part) != keys:
+            raise ValueError("torch.cat of DictObs needs DictObs with the same keys")
+    return DictObs({key: th.cat([part[key] for part in tensors], dim=dim) for key in tensors[0]})
+
+
+#: Box observations as one tensor, Dict observations as a :class:`DictObs`.
+Observations = th.Tensor | DictObs
 
 
 class SequenceSamples(NamedTuple):
     """
     A batch of segments (docs/operators.md section 1). ``B`` segments of at most ``K`` transitions.
 
-    Entries where ``mask == 0`` hold stale data and must never change a result.
+    Entries where ``mask == 0`` hold stale data and must never change a result. For Dict observation
+    spaces ``observations`` and ``next_observations`` are :class:`DictObs` (``key -> [B, K, *shape]``).
     """
 
-    observations: th.Tensor  # [B, K, *obs_shape]  s_i
+    observations: Observations  # [B, K, *obs_shape]  s_i
     actions: th.Tensor  # [B, K, action_dim]  a_i (scaled to [-1, 1] for Box actions)
-    next_observations: th.Tensor  # [B, K, *obs_shape]  s_{i+1}
+    next_observations: Observations  # [B, K, *obs_shape]  s_{i+1}
     rewards: th.Tensor  # [B, K]  r_i
     terminations: th.Tensor  # [B, K]  1 where s_{i+1} is terminal (not a time-limit truncation)
     mask: th.Tensor  # [B, K]  1 where transition i belongs to the segment (a prefix)
@@ -65,8 +114,11 @@ class SequenceReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         segment_length: int = 5,
     ):
-        if isinstance(observation_space, spaces.Dict):
-            raise ValueError("SequenceReplayBuffer does not support Dict observation spaces")
+        if isinstance(observation_space, spaces.Dict) and not isinstance(self, DictReplayBuffer):
+            raise ValueError(
+                "SequenceReplayBuffer stores Box observations; use SequenceDictReplayBuffer for a Dict observation space "
+                "(the algorithms choose it by themselves when replay_buffer_class is left to its default)"
+            )
         if not isinstance(segment_length, (int, np.integer)) or segment_length < 1:
             raise ValueError(f"segment_length must be an integer >= 1, got {segment_length!r}")
         super().__init__(
@@ -95,10 +147,10 @@ class SequenceReplayBuffer(ReplayBuffer):
         """
         self._staged_log_prob = None if log_prob is None else np.asarray(log_prob, dtype=np.float32)
 
-    def add(
+    def add(  # type: ignore[override]
         self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
+        obs: np.ndarray | dict[str, np.ndarray],
+        next_obs: np.ndarray | dict[str, np.ndarray],
         action: np.ndarray,
         reward: np.ndarray,
         done: np.ndarray,
@@ -122,6 +174,22 @@ class SequenceReplayBuffer(ReplayBuffer):
                 raise ValueError(f"log_prob must have shape ({self.n_envs},), got {log_prob.shape}")
             self.log_probs[self.pos] = log_prob
         super().add(obs, next_obs, action, reward, done, infos)
+
+    def end_streams(self) -> None:
+        """
+        End every env's stream at its newest stored transition, as a time-limit truncation would (``done`` and
+        ``timeout`` set; its target still bootstraps from its own next observation): the next transition added
+        starts a new episode, so no segment may run from one into the other.
+
+        The algorithms call it when ``learn()`` resets the environment, e.g. after a model and its buffer are loaded.
+        A transition that already ended its episode keeps its flags.
+        """
+        if self.pos == 0 and not self.full:
+            return
+        newest = (self.pos - 1) % self.buffer_size
+        ended = self.dones[newest] > 0
+        self.timeouts[newest] = np.where(ended, self.timeouts[newest], 1.0)
+        self.dones[newest] = 1.0
 
     def _start_indices(self, batch_size: int) -> np.ndarray:
         """Uniform start positions over the written transitions, as SB3 draws them."""
@@ -168,18 +236,95 @@ class SequenceReplayBuffer(ReplayBuffer):
         ended_before[:, 1:] = np.cumsum(dones[:, :-1], axis=1) > 0
         mask = before_head & ~ended_before  # [B, K], a prefix with mask[:, 0] = True
 
-        if self.optimize_memory_usage:
-            next_obs = self.observations[(indices + 1) % self.buffer_size, envs]
-        else:
-            next_obs = self.next_observations[indices, envs]
+        observations, next_observations = self._segment_observations(indices, envs, env)
         terminations = self.dones[indices, envs] * (1.0 - self.timeouts[indices, envs])  # [B, K]
 
         return SequenceSamples(
-            observations=self.to_torch(self._normalize_obs(self.observations[indices, envs], env), copy=False),  # type: ignore[arg-type]
+            observations=observations,
             actions=self.to_torch(self.actions[indices, envs], copy=False),
-            next_observations=self.to_torch(self._normalize_obs(next_obs, env), copy=False),  # type: ignore[arg-type]
+            next_observations=next_observations,
             rewards=self.to_torch(self._normalize_reward(self.rewards[indices, envs], env), copy=False),
             terminations=self.to_torch(terminations.astype(np.float32), copy=False),
             mask=self.to_torch(mask.astype(np.float32), copy=False),
             log_probs=self.to_torch(self.log_probs[indices, envs], copy=False),
+        )
+
+    def _segment_observations(
+        self, indices: np.ndarray, envs: np.ndarray, env: VecNormalize | None
+    ) -> tuple[Observations, Observations]:
+        """``s_i`` and ``s_{i+1}`` ``[B, K, *obs_shape]`` of the ``[B, K]`` slots ``indices`` of the envs ``envs``."""
+        if self.optimize_memory_usage:
+            next_obs = self.observations[(indices + 1) % self.buffer_size, envs]
+        else:
+            next_obs = self.next_observations[indices, envs]
+        return (
+            self.to_torch(self._normalize_obs(self.observations[indices, envs], env), copy=False),  # type: ignore[arg-type]
+            self.to_torch(self._normalize_obs(next_obs, env), copy=False),  # type: ignore[arg-type]
+        )
+
+
+class SequenceDictReplayBuffer(SequenceReplayBuffer, DictReplayBuffer):
+    """
+    :class:`SequenceReplayBuffer` for Dict observation spaces: SB3's
+    :class:`~stable_baselines3.common.buffers.DictReplayBuffer` storage (one array per key, each transition stored
+    once) plus the float32 column of behaviour log-probabilities, sampled as ``[B, K]`` segments by the same rules.
+    ``observations`` and ``next_observations`` of the samples are :class:`DictObs`; VecNormalize normalises, at
+    sample time, the keys it was set up for (its ``norm_obs_keys``).
+
+    The multi-step algorithms use it by themselves for Dict observation spaces. As SB3's ``DictReplayBuffer``, it has
+    no ``optimize_memory_usage``. HER's goal relabelling is not provided.
+
+    :param buffer_size: Max number of transitions (over all envs, as in SB3)
+    :param observation_space: A Dict observation space with string keys
+    :param action_space: Action space
+    :param device: PyTorch device
+    :param n_envs: Number of parallel environments
+    :param optimize_memory_usage: Must be False
+    :param handle_timeout_termination: Treat time-limit truncations as non-terminal (they still end segments)
+    :param segment_length: ``K``, the maximum number of transitions per segment
+    """
+
+    observations: dict[str, np.ndarray]  # type: ignore[assignment]
+    next_observations: dict[str, np.ndarray]  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        segment_length: int = 5,
+    ):
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"SequenceDictReplayBuffer needs a Dict observation space, got {type(observation_space).__name__}; "
+                "use SequenceReplayBuffer"
+            )
+        keys = [key for key in observation_space.spaces if not isinstance(key, str)]
+        if keys:
+            raise ValueError(f"the keys of a Dict observation space must be strings, got {keys!r}")
+        if optimize_memory_usage:
+            raise ValueError("SequenceDictReplayBuffer does not support optimize_memory_usage (as SB3's DictReplayBuffer)")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=False,
+            handle_timeout_termination=handle_timeout_termination,
+            segment_length=segment_length,
+        )
+
+    def _segment_observations(
+        self, indices: np.ndarray, envs: np.ndarray, env: VecNormalize | None
+    ) -> tuple[Observations, Observations]:
+        observations = self._normalize_obs({key: obs[indices, envs] for key, obs in self.observations.items()}, env)
+        next_observations = self._normalize_obs({key: obs[indices, envs] for key, obs in self.next_observations.items()}, env)
+        return (
+            DictObs({key: self.to_torch(obs, copy=False) for key, obs in observations.items()}),  # type: ignore[union-attr]
+            DictObs({key: self.to_torch(obs, copy=False) for key, obs in next_observations.items()}),  # type: ignore[union-attr]
         )

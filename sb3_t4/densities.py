@@ -62,14 +62,14 @@ def uniform_plus_noise_log_prob(actions: th.Tensor, noise_mean: th.Tensor, noise
 
     Inside: ``(Phi((1 - x) / s) - Phi((-1 - x) / s)) / 2`` with ``x = a - m``; at ``+1``:
     ``P(u + n >= 1) = s/2 [G(m/s) - G((m - 2)/s)]`` with ``G(x) = x Phi(x) + phi(x)``, and
-    symmetrically at ``-1``. Computed in float64.
+    symmetrically at ``-1``. Computed in float64, on the device of ``actions``.
 
     :param actions: ``[N, d]``
     :param noise_mean: ``[N, d]``
     :param noise_std: ``[N, d]``
     :return: ``[N]`` (float64)
     """
-    a, m, s = (t.to(th.float64) for t in (actions, noise_mean, noise_std))
+    a, m, s = (t.to(device=actions.device, dtype=th.float64) for t in (actions, noise_mean, noise_std))
     x = a - m
     interior = 0.5 * (th.special.ndtr((1.0 - x) / s) - th.special.ndtr((-1.0 - x) / s))
     upper = 0.5 * s * (_integrated_ndtr(m / s) - _integrated_ndtr((m - 2.0) / s))

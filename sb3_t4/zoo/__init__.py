@@ -15,7 +15,11 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
 - ``rl_zoo3.exp_manager.ExperimentManager``: without ``-conf``, these algorithms read the YAML
   shipped with sb3_t4 (``hyperparams/<algo>.yml``) instead of ``rl_zoo3/hyperparams/<algo>.yml``;
   and ``noise_type: null`` (a TD3 trial without action noise) means "no noise" instead of being
-  passed on to the constructor.
+  passed on to the constructor;
+- ``rl_zoo3.utils.get_model_path``: ``enjoy``, ``record_video`` and ``push_to_hub`` load these algorithms with
+  ``buffer_size=1``, as they do the zoo's own off-policy ones (:mod:`sb3_t4.zoo.inference`);
+- ``rl_zoo3.callbacks.ParallelTrainCallback``: trains a copy of sb3_t4's own class (SAC and TD3 backbones) and
+  refuses DQN/QR-DQN at start (:mod:`sb3_t4.zoo.parallel`).
 
 :func:`register` is idempotent. It runs by itself when ``rl_zoo3`` is imported (the import hook
 ``sb3_t4_zoo_hook``, installed with the package; ``SB3_T4_NO_ZOO_HOOK=1`` switches it off); the
@@ -40,6 +44,8 @@ from sb3_t4.zoo.algorithms import (
     hyperparams_path,
     zoo_algos,
 )
+from sb3_t4.zoo.inference import patch_get_model_path
+from sb3_t4.zoo.parallel import patch_parallel_train_callback
 from sb3_t4.zoo.samplers import CAP_LENGTH_RANGE, LAMBDA_RANGE, convert_params, named, sample_params, sample_trace_params
 
 __all__ = [
@@ -114,7 +120,7 @@ def register() -> None:
     Python runs without ``site`` (``-S``).
     """
     try:
-        from rl_zoo3 import exp_manager, hyperparams_opt, utils
+        from rl_zoo3 import callbacks, exp_manager, hyperparams_opt, utils
     except ImportError as error:
         raise ImportError(f"sb3_t4.zoo needs RL Zoo: pip install 'sb3_t4[zoo]' ({error})") from error
 
@@ -123,6 +129,8 @@ def register() -> None:
         hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = named(sample_params, algo, "sample")
         hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = named(convert_params, algo, "convert")
     _patch_experiment_manager(exp_manager.ExperimentManager)
+    patch_get_model_path(utils)
+    patch_parallel_train_callback(callbacks.ParallelTrainCallback)
     if _register_again not in operators.REGISTRATION_LISTENERS:
         operators.REGISTRATION_LISTENERS.append(_register_again)
 
