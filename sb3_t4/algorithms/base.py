@@ -8,6 +8,7 @@ the discrete one (epsilon-greedy densities, greedy targets) :mod:`sb3_t4.algorit
 
 from __future__ import annotations
 
+import inspect
 import pathlib
 import random
 from abc import abstractmethod
@@ -129,17 +130,32 @@ class MultiStepMixin(_Host):
         self.disagreement = disagreement
         return replay_buffer_class, kwargs
 
-    def _backbone_kwargs(self, arguments: dict[str, Any]) -> dict[str, Any]:
+    def _backbone_arguments(self, backbone: type, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
         """
-        The keyword arguments of the backbone's ``__init__``, from the ``locals()`` of a multi-step class's own
-        ``__init__`` (whose signature repeats the backbone's, plus the trace arguments): the trace arguments are
+        The arguments of ``backbone.__init__`` (SB3's ``SAC``, ``TD3``, ...) bound to what the caller passed, with
+        its defaults filled in (``self`` left out): a multi-step class takes exactly its backbone's arguments, under
+        the same names (so that RL Zoo YAML and Optuna keys pass straight through), plus the trace arguments.
+        """
+        bound = inspect.signature(backbone.__init__).bind(self, *args, **kwargs)
+        bound.apply_defaults()
+        arguments = dict(bound.arguments)
+        del arguments["self"]
+        return arguments
+
+    def _backbone_kwargs(
+        self, arguments: dict[str, Any], operator: str | TraceOperator, cap_length: int, lambda_: float, disagreement: str
+    ) -> dict[str, Any]:
+        """
+        The keyword arguments of the backbone's ``__init__`` from :meth:`_backbone_arguments`: the trace arguments are
         validated and kept (:meth:`_init_multistep`), the buffer becomes a :class:`SequenceReplayBuffer`, SB3's
         ``n_steps`` is 1 and the model is set up by the caller.
         """
-        kwargs = {key: value for key, value in arguments.items() if key not in ("self", "__class__")}
-        trace = {key: kwargs.pop(key) for key in ("operator", "cap_length", "lambda_", "disagreement")}
+        kwargs = dict(arguments)
         kwargs["replay_buffer_class"], kwargs["replay_buffer_kwargs"] = self._init_multistep(
-            **trace,
+            operator,
+            cap_length,
+            lambda_,
+            disagreement,
             gamma=kwargs["gamma"],
             buffer_size=kwargs["buffer_size"],
             n_steps=kwargs["n_steps"],
@@ -449,3 +465,28 @@ def fused_adam_supported(device: th.device | str) -> bool:
     except (RuntimeError, TypeError, ValueError):
         return False
     return True
+
+
+#: The trace arguments every multi-step backbone adds to its SB3 backbone's: ``(name, default, annotation)``.
+TRACE_ARGUMENTS = (
+    ("operator", "t4", "str | TraceOperator"),
+    ("cap_length", 5, "int"),
+    ("lambda_", 0.7, "float"),
+    ("disagreement", "paper", "str"),
+)
+
+
+def multistep_signature(backbone: type) -> inspect.Signature:
+    """
+    The signature of a multi-step class's ``__init__``: its backbone's (``SAC.__init__``, ...), then the keyword-only
+    trace arguments, then ``_init_setup_model`` (what ``help()`` and ``inspect.signature`` show).
+    """
+    parameters = list(inspect.signature(backbone.__init__).parameters.values())
+    setup = [p for p in parameters if p.name == "_init_setup_model"]
+    parameters = [p for p in parameters if p.name != "_init_setup_model"]
+    keyword = inspect.Parameter.KEYWORD_ONLY
+    parameters += [
+        inspect.Parameter(name, keyword, default=default, annotation=hint) for name, default, hint in TRACE_ARGUMENTS
+    ]
+    parameters += [p.replace(kind=keyword) for p in setup]
+    return inspect.Signature(parameters)

@@ -7,15 +7,14 @@ from typing import Any, ClassVar
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SACPolicy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import successor_to_step
+from sb3_t4.algorithms.base import multistep_signature, successor_to_step
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
@@ -66,51 +65,31 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         self,
         policy: str | type[SACPolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 3e-4,
-        buffer_size: int = 1_000_000,
-        learning_starts: int = 100,
-        batch_size: int = 256,
-        tau: float = 0.005,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
-        action_noise: ActionNoise | None = None,
-        replay_buffer_class: type[ReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        n_steps: int = 1,
-        ent_coef: str | float = "auto",
-        target_update_interval: int = 1,
-        target_entropy: str | float = "auto",
-        use_sde: bool = False,
-        sde_sample_freq: int = -1,
-        use_sde_at_warmup: bool = False,
-        stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        verbose: int = 0,
-        seed: int | None = None,
-        device: th.device | str = "auto",
+        *args: Any,
         operator: str | TraceOperator = "t4",
         cap_length: int = 5,
         lambda_: float = 0.7,
         disagreement: str = "paper",
-        _init_setup_model: bool = True,
+        **kwargs: Any,
     ):
+        arguments = self._backbone_arguments(SAC, (policy, env, *args), kwargs)
         if operator_class(operator).reads & {"log_mu", "log_pi"}:
-            if use_sde:
+            if arguments["use_sde"]:
                 raise ValueError(
                     f"operator {operator_class(operator).name!r} reads policy densities, which gSDE's correlated "
                     "exploration does not provide; use use_sde=False or operator='nstep'/'pql'/'one_step'"
                 )
-            if action_noise is not None:
+            if arguments["action_noise"] is not None:
                 raise ValueError(
                     f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for SAC "
                     "with extra action noise (a squashed Gaussian convolved with the noise); use action_noise=None"
                 )
-        super().__init__(**self._backbone_kwargs(locals()))
-        if _init_setup_model:
+        setup_model = arguments.pop("_init_setup_model")
+        super().__init__(**self._backbone_kwargs(arguments, operator, cap_length, lambda_, disagreement))
+        if setup_model:
             self._setup_model()
+
+    __init__.__signature__ = multistep_signature(SAC)  # type: ignore[attr-defined]
 
     # ------------------------------------------------------------------ collection
 

@@ -7,15 +7,14 @@ from typing import Any, ClassVar
 import numpy as np
 import torch as th
 from stable_baselines3 import TD3
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import successor_to_step
+from sb3_t4.algorithms.base import multistep_signature, successor_to_step
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import clipped_gaussian_log_prob
@@ -72,43 +71,26 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         self,
         policy: str | type[TD3Policy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 1e-3,
-        buffer_size: int = 1_000_000,
-        learning_starts: int = 100,
-        batch_size: int = 256,
-        tau: float = 0.005,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
-        action_noise: ActionNoise | None = None,
-        replay_buffer_class: type[ReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        n_steps: int = 1,
-        policy_delay: int = 2,
-        target_policy_noise: float = 0.2,
-        target_noise_clip: float = 0.5,
-        stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        verbose: int = 0,
-        seed: int | None = None,
-        device: th.device | str = "auto",
+        *args: Any,
         operator: str | TraceOperator = "t4",
         cap_length: int = 5,
         lambda_: float = 0.7,
         disagreement: str = "paper",
-        _init_setup_model: bool = True,
+        **kwargs: Any,
     ):
-        check_behaviour_noise(operator, action_noise)
-        if "log_pi" in operator_class(operator).reads and not target_policy_noise > 0:
+        arguments = self._backbone_arguments(TD3, (policy, env, *args), kwargs)
+        check_behaviour_noise(operator, arguments["action_noise"])
+        if "log_pi" in operator_class(operator).reads and not arguments["target_policy_noise"] > 0:
             raise ValueError(
                 f"operator {operator_class(operator).name!r} reads log pi, the density of the target actor with "
-                f"Gaussian smoothing of width target_policy_noise; it must be > 0, got {target_policy_noise}"
+                f"Gaussian smoothing of width target_policy_noise; it must be > 0, got {arguments['target_policy_noise']}"
             )
-        super().__init__(**self._backbone_kwargs(locals()))
-        if _init_setup_model:
+        setup_model = arguments.pop("_init_setup_model")
+        super().__init__(**self._backbone_kwargs(arguments, operator, cap_length, lambda_, disagreement))
+        if setup_model:
             self._setup_model()
+
+    __init__.__signature__ = multistep_signature(TD3)  # type: ignore[attr-defined]
 
     # ------------------------------------------------------------------ collection
 

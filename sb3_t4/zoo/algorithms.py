@@ -16,6 +16,7 @@ An operator registered later (:func:`sb3_t4.operators.register_operator`) gets i
 from __future__ import annotations
 
 import functools
+import inspect
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -90,6 +91,10 @@ def _fixed_class(backbone: str, operator: str, operator_cls: type[TraceOperator]
     def __init__(self: Any, *args: Any, operator: str | TraceOperator = operator, **kwargs: Any) -> None:
         base.__init__(self, *args, operator=_check_fixed(algo, self._fixed_operator, operator), **kwargs)
 
+    signature = inspect.signature(base.__init__)
+    __init__.__signature__ = signature.replace(  # type: ignore[attr-defined]
+        parameters=[p.replace(default=operator) if p.name == "operator" else p for p in signature.parameters.values()]
+    )
     doc = (
         f":class:`~sb3_t4.{base.__name__}` with the operator fixed to ``{operator!r}`` "
         f"(:class:`~{operator_cls.__module__}.{operator_cls.__qualname__}`; RL Zoo: ``{algo}``)."
