@@ -55,23 +55,12 @@ from sb3_t4.reporting import cpu_model
 
 OPERATOR_NAMES = ("one_step", "nstep", "pql", "retrace", "t4")
 #: Goals: maximum ratio (time per env step / SB3 backbone's with the same fused Adam), by backbone, row and batch size.
+_BOOKKEEPING = {"one_step": {100: 1.03, 256: 1.03}, "nstep": {100: 1.05, 256: 1.05}}
+_CORRECTED = {"sac": {100: 1.45, 256: 1.7}, "td3": {100: 1.6, 256: 1.9}}  # retrace, t4 and t4 with the coupling proxy
 GOALS: dict[str, dict[str, dict[int, float]]] = {
-    "sac": {
-        "one_step": {100: 1.03, 256: 1.03},
-        "nstep": {100: 1.05, 256: 1.05},
-        "pql": {100: 1.3, 256: 1.7},
-        "retrace": {100: 1.45, 256: 1.7},
-        "t4": {100: 1.45, 256: 1.7},
-        "t4_coupling": {100: 1.45, 256: 1.7},
-    },
-    "td3": {
-        "one_step": {100: 1.03, 256: 1.03},
-        "nstep": {100: 1.05, 256: 1.05},
-        "retrace": {100: 1.6, 256: 1.9},
-        "t4": {100: 1.6, 256: 1.9},
-        "t4_coupling": {100: 1.6, 256: 1.9},
-    },
+    algo: {**_BOOKKEEPING, **dict.fromkeys(("retrace", "t4", "t4_coupling"), goals)} for algo, goals in _CORRECTED.items()
 }
+GOALS["sac"]["pql"] = {100: 1.3, 256: 1.7}
 #: Goals for the default against default ratio (our class with its defaults / SB3's class with its defaults), batch 100.
 DEFAULT_GOALS = {"sac": {"t4": 1.15}, "td3": {"t4": 1.35}}
 #: Goal for the non-train time per env step (acting, log beta, storing): at most this many ms above SB3's.

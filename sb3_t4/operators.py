@@ -24,7 +24,7 @@ from __future__ import annotations
 import inspect
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import ClassVar, NamedTuple, TypeVar
 
 import torch as th
@@ -36,6 +36,7 @@ __all__ = [
     "NStep",
     "OneStep",
     "PengQLambda",
+    "RegistryView",
     "Retrace",
     "TraceOperator",
     "TraceResult",
@@ -437,19 +438,10 @@ class TraceOperator(ABC):
         return TraceResult(targets, effective_lengths(traces.coefs), traces.coefs, traces.disagreement)
 
     def targets(
-        self,
-        rewards: th.Tensor,
-        terminations: th.Tensor,
-        mask: th.Tensor,
-        next_values: th.Tensor,
-        q_taken: th.Tensor | None = None,
-        log_pi: th.Tensor | None = None,
-        log_mu: th.Tensor | None = None,
-        uniform: th.Tensor | None = None,
-        generator: th.Generator | None = None,
+        self, *args: th.Tensor | th.Generator | None, **kwargs: th.Tensor | th.Generator | None
     ) -> tuple[th.Tensor, th.Tensor]:
-        """``(targets [B], lengths [B])``; the arguments are those of :meth:`compute`."""
-        result = self.compute(rewards, terminations, mask, next_values, q_taken, log_pi, log_mu, uniform, generator)
+        """``(targets [B], lengths [B])`` of :meth:`compute`, which takes the same arguments."""
+        result = self.compute(*args, **kwargs)  # type: ignore[arg-type]
         return result.targets, result.lengths
 
     def _require(self, **tensors: th.Tensor | None) -> None:
@@ -466,6 +458,30 @@ OPERATORS: dict[str, type[TraceOperator]] = {}
 #: operator registered after the zoo integration ran still gets its zoo algorithms).
 REGISTRATION_LISTENERS: list[Callable[[str], None]] = []
 _OperatorT = TypeVar("_OperatorT", bound=type[TraceOperator])
+_V = TypeVar("_V")
+
+
+class RegistryView(Mapping[str, _V]):
+    """
+    A read-only mapping rebuilt from the operator registry on every access (``build()`` returns the table), so that
+    what is derived from the registered operators (RL Zoo's algorithms, the benchmark presets) follows it.
+    """
+
+    def __init__(self, build: Callable[[], dict[str, _V]], name: str) -> None:
+        self._build = build
+        self._name = name
+
+    def __getitem__(self, key: str) -> _V:
+        return self._build()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._build())
+
+    def __len__(self) -> int:
+        return len(self._build())
+
+    def __repr__(self) -> str:
+        return f"{self._name}({sorted(self)})"
 
 
 def register_operator(name: str, *, overwrite: bool = False) -> Callable[[_OperatorT], _OperatorT]:

@@ -13,7 +13,7 @@ from collections.abc import Iterable, Sequence
 from importlib import metadata
 from typing import Any
 
-__all__ = ["PACKAGES", "cpu_model", "hardware", "markdown_table", "memory_gib", "version_line", "versions"]
+__all__ = ["PACKAGES", "cpu_model", "hardware", "markdown_table", "memory_gib", "produced_by", "version_line", "versions"]
 
 #: Packages whose versions a benchmark records (those installed; distribution names).
 PACKAGES = (
@@ -89,3 +89,8 @@ def markdown_table(header: Sequence[Any], rows: Iterable[Sequence[Any]], align: 
     lines = ["| " + " | ".join(cell(h) for h in header) + " |", "|" + "|".join(separator) + "|"]
     lines += ["| " + " | ".join(cell(value) for value in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def produced_by(title: str, command: str) -> list[str]:
+    """The opening lines of a Markdown report: its title and the command that wrote it, in a code block."""
+    return [f"# {title}", "", "Produced by", "", "```", command, "```", ""]

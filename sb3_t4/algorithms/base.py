@@ -70,6 +70,8 @@ class MultiStepMixin(_Host):
     replay_buffer: SequenceReplayBuffer | None
     #: default ``tb_log_name`` of :meth:`learn`
     _default_tb_log_name: ClassVar[str] = "MultiStep"
+    #: the SB3 algorithm the class extends (set for every concrete subclass)
+    _backbone: ClassVar[type]
 
     def _init_multistep(
         self,
@@ -129,6 +131,41 @@ class MultiStepMixin(_Host):
         self.lambda_ = float(lambda_)
         self.disagreement = disagreement
         return replay_buffer_class, kwargs
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        from stable_baselines3.common.base_class import BaseAlgorithm
+
+        backbones = [c for c in cls.__mro__ if issubclass(c, BaseAlgorithm) and not issubclass(c, MultiStepMixin)]
+        if backbones:  # a concrete algorithm: its SB3 backbone is the first SB3 class of its bases
+            cls._backbone = backbones[0]
+            # help() and inspect.signature show the backbone's arguments followed by the trace arguments
+            cls.__signature__ = multistep_signature(backbones[0])  # type: ignore[attr-defined]
+
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        *args: Any,
+        operator: str | TraceOperator = "t4",
+        cap_length: int = 5,
+        lambda_: float = 0.7,
+        disagreement: str = "paper",
+        **kwargs: Any,
+    ) -> None:
+        """
+        The SB3 backbone's arguments, unchanged and under the same names (so that RL Zoo YAML and Optuna keys pass
+        straight through), plus the trace arguments, keyword only (see the class docstring).
+        """
+        arguments = self._backbone_arguments(self._backbone, (policy, env, *args), kwargs)
+        self._check_backbone_arguments(operator, arguments)
+        setup_model = arguments.pop("_init_setup_model")
+        super().__init__(**self._backbone_kwargs(arguments, operator, cap_length, lambda_, disagreement))
+        if setup_model:
+            self._setup_model()
+
+    def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
+        """Refuse backbone arguments that contradict the operator (ValueError); the backbone's own rules."""
 
     def _backbone_arguments(self, backbone: type, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
         """
@@ -478,10 +515,11 @@ TRACE_ARGUMENTS = (
 
 def multistep_signature(backbone: type) -> inspect.Signature:
     """
-    The signature of a multi-step class's ``__init__``: its backbone's (``SAC.__init__``, ...), then the keyword-only
-    trace arguments, then ``_init_setup_model`` (what ``help()`` and ``inspect.signature`` show).
+    The signature of a multi-step class (its ``__signature__``): its backbone's ``__init__`` arguments (``SAC``'s,
+    ...), then the keyword-only trace arguments, then ``_init_setup_model`` (what ``help()`` and
+    ``inspect.signature`` show).
     """
-    parameters = list(inspect.signature(backbone.__init__).parameters.values())
+    parameters = list(inspect.signature(backbone.__init__).parameters.values())[1:]  # without self
     setup = [p for p in parameters if p.name == "_init_setup_model"]
     parameters = [p for p in parameters if p.name != "_init_setup_model"]
     keyword = inspect.Parameter.KEYWORD_ONLY

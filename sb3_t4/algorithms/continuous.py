@@ -28,6 +28,8 @@ class ContinuousMultiStepMixin(MultiStepMixin):
     in the pass that selects the action.
     """
 
+    critic_target: th.nn.Module  # the backbone's twin target critic (SAC's, TD3's)
+
     def _sample_with_log_prob(
         self, learning_starts: int, action_noise: ActionNoise | None, n_envs: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -93,8 +95,7 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         if q_rows is not None:
             obs_rows.append(data.observations[q_rows])
             action_rows.append(data.actions[q_rows])
-        critic_target = self.critic_target  # type: ignore[attr-defined]
-        q_values = th.cat(critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
+        q_values = th.cat(self.critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
         q_min = th.min(q_values, dim=1).values
         n_bootstrap = next_actions.shape[0]
         next_q = scatter_rows(v_rows, q_min[:n_bootstrap])

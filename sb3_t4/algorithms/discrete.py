@@ -30,6 +30,10 @@ class DiscreteMultiStepMixin(MultiStepMixin):
     DQN) and :meth:`_online_greedy`.
     """
 
+    # the backbone's (DQN's, QR-DQN's)
+    max_grad_norm: float | None
+    exploration_rate: float
+
     @abstractmethod
     def _target_values(self, observations: th.Tensor) -> th.Tensor:
         """Target-network values ``[n, N, |A|]`` (``N = 1`` for a scalar Q-network)."""
@@ -37,6 +41,40 @@ class DiscreteMultiStepMixin(MultiStepMixin):
     @abstractmethod
     def _online_greedy(self, observations: th.Tensor) -> th.Tensor:
         """The greedy action ``[n]`` of the online network, as ``predict`` picks it."""
+
+    @abstractmethod
+    def _loss(self, data: SequenceSamples, targets: th.Tensor) -> th.Tensor:
+        """The backbone's loss at ``(s_0, a_0)`` of each segment against its targets ``[B, N]`` (``N = 1`` for DQN)."""
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """
+        As :meth:`stable_baselines3.DQN.train` and :meth:`sb3_contrib.QRDQN.train`, except that the targets come from
+        :meth:`_multistep_target` (the backbone's :meth:`_loss` compares them with the online network).
+        """
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        max_grad_norm = self.max_grad_norm
+
+        losses = []
+        for _ in range(gradient_steps):
+            replay_data: SequenceSamples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr,assignment]
+            with th.no_grad():
+                result = self._multistep_target(replay_data)
+            self._accumulate_trace_stats(result, replay_data.mask)
+            loss = self._loss(replay_data, result.targets)
+            losses.append(loss.item())
+
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            if max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), max_grad_norm)
+            self.policy.optimizer.step()
+
+        self._n_updates += gradient_steps
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", np.mean(losses))
+        self._record_trace_stats()
 
     def _sample_with_log_prob(
         self, learning_starts: int, action_noise: ActionNoise | None, n_envs: int
@@ -47,7 +85,7 @@ class DiscreteMultiStepMixin(MultiStepMixin):
         actions = np.asarray(buffer_action).reshape(-1)
         if warmup:
             return action, buffer_action, np.full(actions.shape, -math.log(n_actions), dtype=np.float32)
-        epsilon = float(self.exploration_rate)  # type: ignore[attr-defined]
+        epsilon = float(self.exploration_rate)
         with th.no_grad():
             greedy = self._online_greedy(self._observation_tensor()).cpu().numpy().reshape(-1)
         prob = epsilon / n_actions + (1.0 - epsilon) * (actions == greedy)

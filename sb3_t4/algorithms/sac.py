@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SACPolicy
+from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import multistep_signature, successor_to_step
+from sb3_t4.algorithms.base import successor_to_step
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
@@ -53,26 +51,10 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
     ``replay_buffer_class``, which must be a :class:`~sb3_t4.SequenceReplayBuffer`.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
-        "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
-    }
     policy: SACPolicy
     _default_tb_log_name = "SACMultiStep"
 
-    def __init__(
-        self,
-        policy: str | type[SACPolicy],
-        env: GymEnv | str,
-        *args: Any,
-        operator: str | TraceOperator = "t4",
-        cap_length: int = 5,
-        lambda_: float = 0.7,
-        disagreement: str = "paper",
-        **kwargs: Any,
-    ):
-        arguments = self._backbone_arguments(SAC, (policy, env, *args), kwargs)
+    def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
         if operator_class(operator).reads & {"log_mu", "log_pi"}:
             if arguments["use_sde"]:
                 raise ValueError(
@@ -84,12 +66,6 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
                     f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for SAC "
                     "with extra action noise (a squashed Gaussian convolved with the noise); use action_noise=None"
                 )
-        setup_model = arguments.pop("_init_setup_model")
-        super().__init__(**self._backbone_kwargs(arguments, operator, cap_length, lambda_, disagreement))
-        if setup_model:
-            self._setup_model()
-
-    __init__.__signature__ = multistep_signature(SAC)  # type: ignore[attr-defined]
 
     # ------------------------------------------------------------------ collection
 

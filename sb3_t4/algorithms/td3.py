@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3 import TD3
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.td3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, TD3Policy
+from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import multistep_signature, successor_to_step
+from sb3_t4.algorithms.base import successor_to_step
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import clipped_gaussian_log_prob
@@ -59,38 +57,16 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
     ``replay_buffer_class``, which must be a :class:`~sb3_t4.SequenceReplayBuffer`.
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
-        "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
-    }
     policy: TD3Policy
     _default_tb_log_name = "TD3MultiStep"
 
-    def __init__(
-        self,
-        policy: str | type[TD3Policy],
-        env: GymEnv | str,
-        *args: Any,
-        operator: str | TraceOperator = "t4",
-        cap_length: int = 5,
-        lambda_: float = 0.7,
-        disagreement: str = "paper",
-        **kwargs: Any,
-    ):
-        arguments = self._backbone_arguments(TD3, (policy, env, *args), kwargs)
+    def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
         check_behaviour_noise(operator, arguments["action_noise"])
         if "log_pi" in operator_class(operator).reads and not arguments["target_policy_noise"] > 0:
             raise ValueError(
                 f"operator {operator_class(operator).name!r} reads log pi, the density of the target actor with "
                 f"Gaussian smoothing of width target_policy_noise; it must be > 0, got {arguments['target_policy_noise']}"
             )
-        setup_model = arguments.pop("_init_setup_model")
-        super().__init__(**self._backbone_kwargs(arguments, operator, cap_length, lambda_, disagreement))
-        if setup_model:
-            self._setup_model()
-
-    __init__.__signature__ = multistep_signature(TD3)  # type: ignore[attr-defined]
 
     # ------------------------------------------------------------------ collection
 

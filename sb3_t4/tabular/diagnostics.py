@@ -80,7 +80,7 @@ def action_tv(behaviour: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def disagreement_probabilities(behaviour: np.ndarray, target: np.ndarray, kind: str = "paper") -> np.ndarray:
     """
-    T4's per-step disagreement probability at each stored pair ``(s, a)`` (operators.md section 4).
+    T4's per-step disagreement probability at each stored pair ``(s, a)`` (docs/operators.md section 4).
 
     - ``"paper"`` (Eq. 16): ``clip(1 - min(beta(a|s), pi(a|s)), 0, 1)``
     - ``"coupling"``: ``1 - min(1, pi(a|s) / beta(a|s))`` (1 where ``beta = 0 < pi`` is impossible, a ratio of 1
@@ -385,7 +385,7 @@ def expected_truncation_length(
     initial_pairs: np.ndarray | None = None,
 ) -> float:
     """
-    Exact ``E[K_hat]`` of T4 on behaviour trajectories (operators.md section 4):
+    Exact ``E[K_hat]`` of T4 on behaviour trajectories (docs/operators.md section 4):
     ``K_hat = max(1, min(H, T_hat, L))`` with ``T_hat`` the first ``j >= 1`` with ``A_j = 0``,
     ``A_j ~ Bernoulli(p(s_j, a_j))`` and ``L`` the valid length (the cap or the episode end).
 

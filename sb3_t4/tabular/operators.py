@@ -16,7 +16,7 @@ no later terms"), ``Pi^f[s, (s, a)] = f(s, a)`` and ``P^f = P Pi^f``:
 - Retrace family, trace ``c(s, a)`` Markov in the stored pair:
   ``R Q = Q + sum_{t<K} C^t (r + gamma P^pi Q - Q)`` with ``C = gamma P^{beta c}``.
   ``retrace``: ``c = lambda min(1, pi/beta)``. ``t4``: ``prod_{j<=t} c_j = lambda^t prod_{j<=t} A_j`` for
-  ``t < min(H, L)`` (operators.md section 4: ``c_j = lambda`` for ``1 <= j < K_hat``), and
+  ``t < min(H, L)`` (docs/operators.md section 4: ``c_j = lambda`` for ``1 <= j < K_hat``), and
   ``E[A_j | s_j, a_j] = p(s_j, a_j)``, so ``c = lambda p`` and the sum stops at ``min(K, H)``.
 
 ``K = inf`` gives the untruncated operators (for ``t4`` with ``use_horizon=False`` this is Eq. (6)).

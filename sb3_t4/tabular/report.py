@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_t4.operators import discount_horizon
-from sb3_t4.reporting import cpu_model, markdown_table
+from sb3_t4.reporting import cpu_model, markdown_table, produced_by
 from sb3_t4.tabular.experiments import EnvSetup, LabConfig
 
 __all__ = ["environment_lines", "write_summary"]
@@ -294,7 +294,7 @@ def _section_meeting(setups: list[EnvSetup], meeting: dict[str, list[dict[str, A
         "whatever the mixing time of P^beta; E[T] measures the disagreement of the two kernels, not the mixing of either.",
         "",
         "Truncation (Eq. 43): K = min(1/(1-gamma), E[T]) with the horizon H = ceil(1/(1-gamma) - 1e-9) of "
-        "operators.md; Eq. (4) "
+        "docs/operators.md; Eq. (4) "
         "asks for K of the order of min(1/(1-gamma), tau_mix) (here tau_mix at eps = 1/(2e)). E[min(H, T)] is exact (the "
         "same functional applied to the true meeting time that T4 applies to its estimate), E[K_hat] is T4's exact expected "
         "truncation length on behaviour trajectories from P_0 x beta with no cap:",
@@ -591,10 +591,10 @@ def _section_notes(results: dict[str, Any], config: LabConfig) -> list[str]:
     lines = [
         "## Notes on the contract and the paper",
         "",
-        "- Trace product. With operators.md's K_hat = max(1, min(H, T, L)) and T the first j >= 1 with A_j = 0, the trace "
-        "c_j is lambda exactly when A_1 = ... = A_j = 1 (A_j included) and j < min(H, L); so prod_(j<=t) c_j = lambda^t "
-        "prod_(j<=t) A_j for t < min(H, L), which is Eq. (6), and the expected T4 operator is Retrace with the Markov trace "
-        "lambda p(s, a), summed over t < min(K, H).",
+        "- Trace product. With docs/operators.md's K_hat = max(1, min(H, T, L)) and T the first j >= 1 with A_j = 0, "
+        "the trace c_j is lambda exactly when A_1 = ... = A_j = 1 (A_j included) and j < min(H, L); so prod_(j<=t) c_j = "
+        "lambda^t prod_(j<=t) A_j for t < min(H, L), which is Eq. (6), and the expected T4 operator is Retrace with the "
+        "Markov trace lambda p(s, a), summed over t < min(K, H).",
         f"- Horizon: H = ceil(1/(1-gamma) - 1e-9): {horizons}. At small gamma it, not the cap, decides T4's length.",
         "- Direction of A_j: the main text's mechanism (A_j = 1: still apart, continue) is the one implemented and analysed "
         "here. With the paper proxy, identical stochastic policies give p = 1 - beta(a|s) > 0, so traces continue although "
@@ -611,8 +611,8 @@ def _section_notes(results: dict[str, Any], config: LabConfig) -> list[str]:
         "- Theorem 1's conditions exclude gamma = 0.99 unless xi < 1/0.99 - 1 = 0.0101.",
         "- Eq. (42) is derived after dropping 1 - alpha + d/alpha (Appendix I, Step 2, the approximation sign); with "
         "beta = pi it predicts tau_mix <= 2e.",
-        "- Table 1's uncorrected and Peng rows have the typos operators.md lists (bootstrap at s_1; missing final "
-        "bootstrap); the exact operators here follow operators.md's closed forms.",
+        "- Table 1's uncorrected and Peng rows have the typos docs/operators.md lists (bootstrap at s_1; missing final "
+        "bootstrap); the exact operators here follow docs/operators.md's closed forms.",
         "",
     ]
     return lines
@@ -636,14 +636,7 @@ def write_summary(
     """
     setups: list[EnvSetup] = results["setups"]
     lines = [
-        "# Tabular theory lab: Section 4 diagnostics and exact operators",
-        "",
-        "Produced by",
-        "",
-        "```",
-        command,
-        "```",
-        "",
+        *produced_by("Tabular theory lab: Section 4 diagnostics and exact operators", command),
         *environment_lines(blas_threads),
         f"- runtime: {timings.get('total', math.nan):.1f} s in all ("
         + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "total")

@@ -1,6 +1,6 @@
 """
 Behaviour segments on a finite MDP, laid out as ``sb3_t4.operators`` expects them
-(operators.md section 1), and the sampled targets of those operators.
+(docs/operators.md section 1), and the sampled targets of those operators.
 
 The targets are computed by the very operator classes the deep agents use; only the
 inputs (``next_values``, ``q_taken``, log-probabilities) come from tables here.
@@ -108,7 +108,7 @@ def operator_inputs(
     dtype: th.dtype = th.float64,
 ) -> dict[str, th.Tensor]:
     """
-    The ``[B, K]`` tensors of operators.md section 2 for a tabular ``Q``.
+    The ``[B, K]`` tensors of docs/operators.md section 2 for a tabular ``Q``.
 
     ``next_values = sum_a pi(a|s_{i+1}) Q(s_{i+1}, a)`` (0 after a terminal outcome), ``q_taken = Q(s_j, a_j)``,
     ``log_pi``/``log_mu`` the log-probabilities of the stored action (``-inf`` where the probability is 0).

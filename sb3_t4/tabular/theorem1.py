@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_t4.reporting import produced_by
 from sb3_t4.tabular.diagnostics import disagreement_probabilities, state_tv
 from sb3_t4.tabular.mdp import (
     FiniteMDP,
@@ -920,14 +921,7 @@ def _findings_lines(
     state_row = table.get("state", {"violations_high": 0.0, "conditions_high": 0.0})
     top_gamma = max((g for g, n in zip(config.gammas, per_gamma, strict=True) if n), default=math.nan)
     lines = [
-        "# Theorem 1 over small random MDPs with stochastic targets",
-        "",
-        "Produced by",
-        "",
-        "```",
-        command,
-        "```",
-        "",
+        *produced_by("Theorem 1 over small random MDPs with stochastic targets", command),
         f"- numpy {np.__version__}, Python {platform.python_version()}, {platform.platform()}; one BLAS thread; "
         f"runtime {seconds:.1f} s (search {result.seconds:.1f} s).",
         "- Code: `sb3_t4/tabular/theorem1.py`; tests: `tests/test_theorem1.py`; per-configuration numbers: "

@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import inspect
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -26,7 +26,7 @@ import yaml
 
 from sb3_t4.algorithms import DQNMultiStep, SACMultiStep, TD3MultiStep
 from sb3_t4.algorithms.base import MultiStepMixin
-from sb3_t4.operators import OPERATORS, TraceOperator, operator_class, operator_options, operator_order
+from sb3_t4.operators import OPERATORS, RegistryView, TraceOperator, operator_class, operator_options, operator_order
 
 __all__ = [
     "BACKBONES",
@@ -91,8 +91,8 @@ def _fixed_class(backbone: str, operator: str, operator_cls: type[TraceOperator]
     def __init__(self: Any, *args: Any, operator: str | TraceOperator = operator, **kwargs: Any) -> None:
         base.__init__(self, *args, operator=_check_fixed(algo, self._fixed_operator, operator), **kwargs)
 
-    signature = inspect.signature(base.__init__)
-    __init__.__signature__ = signature.replace(  # type: ignore[attr-defined]
+    signature = inspect.signature(base)
+    fixed_signature = signature.replace(
         parameters=[p.replace(default=operator) if p.name == "operator" else p for p in signature.parameters.values()]
     )
     doc = (
@@ -100,6 +100,7 @@ def _fixed_class(backbone: str, operator: str, operator_cls: type[TraceOperator]
         f"(:class:`~{operator_cls.__module__}.{operator_cls.__qualname__}`; RL Zoo: ``{algo}``)."
     )
     namespace = {"__init__": __init__, "__doc__": doc, "__module__": "sb3_t4.zoo", "_fixed_operator": operator}
+    namespace["__signature__"] = fixed_signature
     cls = type(name, (base,), namespace)
     cls.__qualname__ = name
     return cls
@@ -123,24 +124,8 @@ def zoo_algos() -> dict[str, ZooAlgo]:
     return table
 
 
-class _LiveZooAlgos(Mapping[str, ZooAlgo]):
-    """:func:`zoo_algos` as a read-only mapping that follows the operator registry."""
-
-    def __getitem__(self, algo: str) -> ZooAlgo:
-        return zoo_algos()[algo]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(zoo_algos())
-
-    def __len__(self) -> int:
-        return len(zoo_algos())
-
-    def __repr__(self) -> str:
-        return f"ZOO_ALGOS({sorted(self)})"
-
-
 #: RL Zoo name -> algorithm (the names ``--algo`` accepts once :func:`sb3_t4.zoo.register` has run).
-ZOO_ALGOS: Mapping[str, ZooAlgo] = _LiveZooAlgos()
+ZOO_ALGOS: Mapping[str, ZooAlgo] = RegistryView(zoo_algos, "ZOO_ALGOS")
 
 
 # ---------------------------------------------------------------------------------- packaged hyperparameters

@@ -39,9 +39,6 @@ from sb3_t4.reporting import hardware, markdown_table, versions
 
 __all__ = ["Context", "Writer", "analyze"]
 
-#: Critic targets whose cap length is ablated when runs with several caps are found.
-ABLATED = ("t4", "pql", "nstep", "retrace", "sb3_nstep")
-
 
 class Writer:
     """Writes CSVs and PNGs under ``out``, each stamped with the command, versions and hardware."""
@@ -89,6 +86,11 @@ def _round(value: Any) -> Any:
     if isinstance(value, float | np.floating):
         return float(f"{float(value):.8g}") if math.isfinite(value) else value
     return value
+
+
+def _ci(name: str, point: float, low: float, high: float) -> dict[str, float]:
+    """A point estimate and its CI as CSV columns: ``name``, ``ci_low``, ``ci_high``."""
+    return {name: point, "ci_low": low, "ci_high": high}
 
 
 def _fmt(point: float, low: float | None = None, high: float | None = None, digits: int = 2) -> str:
@@ -422,17 +424,8 @@ def probability_of_improvement_section(ctx: Context) -> None:
                 f"p_{env}": float(metrics.probability_of_improvement(x[:, [j]], y[:, [j]]))
                 for j, env in enumerate(ctx.norm_envs)
             }
-            ctx.poi_rows.append(
-                {
-                    "score": score,
-                    "x": names[key][0],
-                    "y": names[key][1],
-                    "p_x_better": point,
-                    "ci_low": low,
-                    "ci_high": high,
-                    **per_task,
-                }
-            )
+            x_name, y_name = names[key]
+            ctx.poi_rows.append({"score": score, "x": x_name, "y": y_name, **_ci("p_x_better", point, low, high), **per_task})
     if ctx.poi_rows:
         ctx.writer.csv("probability_of_improvement.csv", ctx.poi_rows)
         figures.probability_of_improvement_figure(ctx)
@@ -468,18 +461,8 @@ def trace_section(ctx: Context) -> None:
                     continue
                 mean, low, high = bootstrap_mean_ci(values[:, keep], reps=ctx.reps)
                 for t, m, lo, hi in zip(ends[keep], mean, low, high, strict=True):
-                    ctx.trace_rows.append(
-                        {
-                            "env": env,
-                            "variant": variant,
-                            "tag": tag,
-                            "step_bin_end": int(t),
-                            "n_seeds": len(group),
-                            "mean": m,
-                            "ci_low": lo,
-                            "ci_high": hi,
-                        }
-                    )
+                    key = {"env": env, "variant": variant, "tag": tag, "step_bin_end": int(t), "n_seeds": len(group)}
+                    ctx.trace_rows.append({**key, **_ci("mean", m, lo, hi)})
     if ctx.trace_rows:
         ctx.writer.csv("trace_length.csv", ctx.trace_rows)
         figures.trace_figure(ctx)
@@ -489,7 +472,7 @@ def _ablation_groups(ctx: Context) -> dict[tuple[str, str, str], dict[int, list[
     """``(env, backbone, operator) -> K -> runs`` for the targets run with two or more caps (T4: the paper proxy)."""
     groups: dict[tuple[str, str, str], dict[int, list[Run]]] = {}
     for run in ctx.runs:
-        if run.env not in ctx.references or run.operator not in ABLATED:
+        if run.env not in ctx.references or run.operator == "one_step":  # every other target has a cap length
             continue
         if run.operator == "t4" and run.disagreement != "paper":
             continue
