@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import yaml
 
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
+from sb3_t4.reporting import hardware, versions
 
 if TYPE_CHECKING:
     from sb3_t4.experiments.backends import Backend
@@ -122,8 +123,8 @@ def is_zoo_baseline(algo: str) -> bool:
 def baseline_config(algo: str, env: str) -> dict[str, Any]:
     """
     The YAML entry of a one-step baseline (``sac``, ``td3``, ``dqn``, ``qrdqn``): sb3_t4's ``<algo>_t4.yml`` entry
-    for ``env`` (or its ``default``) with the trace keys removed, so that the baseline and the multi-step variants share every other
-    hyperparameter (for Pendulum-v1 this is exactly the zoo's own ``sac.yml`` entry).
+    for ``env`` (or its ``default``) with the trace keys removed, so that the baseline and the multi-step variants
+    share every other hyperparameter (for Pendulum-v1 this is exactly the zoo's own ``sac.yml`` entry).
     """
     from sb3_t4.zoo import hyperparams_path
 
@@ -135,33 +136,6 @@ def baseline_config(algo: str, env: str) -> dict[str, Any]:
 
 def plan(preset: Preset) -> list[RunSpec]:
     return [RunSpec(preset.name, variant, budget, seed) for variant, budget, seed in runs_of(preset)]
-
-
-def versions() -> dict[str, str]:
-    """Versions of Python and the packages a benchmark depends on."""
-    from importlib import metadata
-
-    found = {"python": platform.python_version()}
-    for package in ("sb3_t4", "stable-baselines3", "rl_zoo3", "torch", "gymnasium", "mujoco", "numpy", "rliable"):
-        try:
-            found[package] = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            pass
-    return found
-
-
-def hardware() -> str:
-    """CPU model and core count (``/proc/cpuinfo`` where available)."""
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as file:
-            for line in file:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} CPU(s), {platform.system()} {platform.release()}"
 
 
 def zoo_run_folder(folder: Path, spec: RunSpec) -> Path:
