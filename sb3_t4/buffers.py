@@ -202,17 +202,25 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError("cannot sample from an empty SequenceReplayBuffer")
         return np.random.randint(0, self.pos, size=batch_size)
 
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> SequenceSamples:  # type: ignore[override]
+    def sample(  # type: ignore[override]
+        self, batch_size: int, env: VecNormalize | None = None, length: int | None = None
+    ) -> SequenceSamples:
         """
         Sample ``batch_size`` segments.
 
         :param batch_size: Number of segments
         :param env: VecNormalize to normalise observations and rewards at sample time
+        :param length: at most this many transitions per segment (default and maximum: ``segment_length``), for a
+            target that reads no further (the one-step operator reads one); the draws are the same whatever it is
         """
-        return self._get_samples(self._start_indices(batch_size), env=env)
+        return self._get_samples(self._start_indices(batch_size), env=env, length=length)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> SequenceSamples:  # type: ignore[override]
-        horizon = self.segment_length
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None, length: int | None = None
+    ) -> SequenceSamples:
+        if length is not None and (not isinstance(length, (int, np.integer)) or length < 1):
+            raise ValueError(f"length must be an integer >= 1, got {length!r}")
+        horizon = self.segment_length if length is None else min(int(length), self.segment_length)
         env_indices = np.random.randint(0, self.n_envs, size=batch_inds.shape)  # [B]
         return self._segments(batch_inds, env_indices, horizon, env)
 

@@ -333,6 +333,8 @@ class TraceOperator(ABC):
     uses_lambda: ClassVar[bool] = True
     label: ClassVar[str] = ""
     order: ClassVar[int] = 100
+    #: the most transitions of a segment the operator reads (``None``: all of them); the algorithms sample no more
+    max_length: ClassVar[int | None] = None
 
     def __init__(self, gamma: float, lambda_: float = 1.0) -> None:
         gamma = float(gamma)
@@ -595,6 +597,7 @@ class OneStep(TraceOperator):
     uses_lambda = False
     label = "one-step"
     order = 0
+    max_length = 1
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(th.zeros(mask.shape, dtype=_float_dtype(mask), device=mask.device))

@@ -225,6 +225,23 @@ def make_buffer(buffer_size: int, n_envs: int = 1, segment_length: int = 5, **kw
 # ----------------------------------------------------------------------------------------------
 
 
+def test_shorter_segments_are_the_first_transitions_of_the_same_draws() -> None:
+    stream = Stream(2, 50, seed=4)
+    rb = make_buffer(40, 2, segment_length=5)
+    stream.fill(rb)
+    np.random.seed(1)
+    full = rb.sample(64)
+    for length in (1, 3, 5, 9):
+        np.random.seed(1)
+        short = rb.sample(64, length=length)
+        k = min(length, 5)
+        assert short.mask.shape == (64, k)
+        for name in ("observations", "actions", "next_observations", "rewards", "terminations", "mask", "log_probs"):
+            np.testing.assert_array_equal(getattr(short, name).numpy(), getattr(full, name).numpy()[:, :k], err_msg=name)
+    with pytest.raises(ValueError, match="length must be an integer >= 1"):
+        rb.sample(4, length=0)
+
+
 @pytest.mark.parametrize("n_envs, buffer_size", [(3, 30), (3, 32), (1, 11)])
 @pytest.mark.parametrize("written_factor", [0.8, 1.0, 1.7, 4.3])
 def test_segments_match_brute_force(n_envs: int, buffer_size: int, written_factor: float) -> None:

@@ -57,7 +57,9 @@ class DiscreteMultiStepMixin(MultiStepMixin):
 
         losses = []
         for _ in range(gradient_steps):
-            replay_data: SequenceSamples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr,assignment]
+            replay_data: SequenceSamples = self.replay_buffer.sample(  # type: ignore[union-attr,assignment,call-arg]
+                batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length
+            )
             with th.no_grad():
                 result = self._multistep_target(replay_data)
             self._accumulate_trace_stats(result, replay_data.mask)

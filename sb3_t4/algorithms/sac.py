@@ -135,7 +135,9 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         actor_losses, critic_losses = [], []
 
         for gradient_step in range(gradient_steps):
-            replay_data: SequenceSamples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr,assignment]
+            replay_data: SequenceSamples = self.replay_buffer.sample(  # type: ignore[union-attr,assignment,call-arg]
+                batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length
+            )
             observations, actions = replay_data.observations[:, 0], replay_data.actions[:, 0]
 
             if self.use_sde:

@@ -131,7 +131,9 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         actor_losses, critic_losses = [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            replay_data: SequenceSamples = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr,assignment]
+            replay_data: SequenceSamples = self.replay_buffer.sample(  # type: ignore[union-attr,assignment,call-arg]
+                batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length
+            )
             observations, actions = replay_data.observations[:, 0], replay_data.actions[:, 0]
 
             with th.no_grad():
