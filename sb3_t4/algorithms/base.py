@@ -23,7 +23,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_t4.buffers import SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
+from sb3_t4.buffers import DictObs, Observations, SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import (
     TraceOperator,
     TraceResult,
@@ -472,6 +472,37 @@ def set_random_state(model: MultiStepMixin, state: dict[str, Any]) -> None:
     if cuda is not None and th.cuda.is_available() and len(cuda) == th.cuda.device_count():
         th.cuda.set_rng_state_all([th.from_numpy(np.array(part, dtype=np.uint8)) for part in cuda])
     model.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def flat_rows(rows: th.Tensor) -> th.Tensor:
+    """The ``True`` entries of a ``[B, K]`` bool tensor as flat indices ``b * K + i`` ``[n]``, in row-major order."""
+    return rows.reshape(-1).nonzero().squeeze(1)
+
+
+def take_rows(x: Observations, index: th.Tensor) -> Observations:
+    """The entries ``index`` (flat, :func:`flat_rows`) of a ``[B, K, *extra]`` tensor (or dict of them): ``[n, *extra]``."""
+    if isinstance(x, DictObs):
+        return DictObs({key: take_rows(value, index) for key, value in x.items()})
+    return x.reshape(-1, *x.shape[2:]).index_select(0, index)
+
+
+def put_rows(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
+    """``[B, K, *extra]`` holding ``values`` (``[n, *extra]``) at the flat indices ``index`` and NaN elsewhere."""
+    batch, horizon = shape
+    out = th.full((batch * horizon, *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
+    out.index_copy_(0, index, values)
+    return out.reshape(batch, horizon, *values.shape[1:])
+
+
+def put_successors(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
+    """
+    :func:`successor_to_step` on flat indices: ``values`` of the rows ``i`` at ``index`` (``b * K + i``) placed at step
+    ``j = i + 1`` of a ``[B, K, *extra]`` tensor, NaN elsewhere (a row ``K - 1`` has no step to go to).
+    """
+    batch, horizon = shape
+    out = th.full((batch * (horizon + 1), *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
+    out.index_copy_(0, index + index // horizon + 1, values)  # row b, column i + 1 of a [B, K + 1] layout
+    return out.reshape(batch, horizon + 1, *values.shape[1:])[:, :horizon]
 
 
 def scatter_rows(rows: th.Tensor, values: th.Tensor) -> th.Tensor:

@@ -11,7 +11,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.noise import ActionNoise
 
-from sb3_t4.algorithms.base import MultiStepMixin, scatter_rows
+from sb3_t4.algorithms.base import MultiStepMixin, flat_rows, put_rows, take_rows
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import is_gaussian_noise, noise_gaussian, uniform_log_prob, uniform_plus_noise_log_prob
 from sb3_t4.operators import TraceOperator, operator_class
@@ -78,29 +78,26 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         """
 
     def _target_critic_rows(
-        self,
-        data: SequenceSamples,
-        v_rows: th.Tensor,
-        next_actions: th.Tensor,
-        q_rows: th.Tensor | None,
+        self, data: SequenceSamples, v_index: th.Tensor, next_actions: th.Tensor, q_rows: th.Tensor | None
     ) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        ``min_j Qbar_j`` at ``(s_{i+1}, next_actions)`` on ``v_rows`` and at the stored ``(s_j, a_j)``
-        on ``q_rows``, in one stacked pass of the target critic.
+        ``min_j Qbar_j`` at ``(s_{i+1}, next_actions)`` on the bootstrap rows ``v_index`` (flat, :func:`flat_rows`) and
+        at the stored ``(s_j, a_j)`` on ``q_rows``, in one stacked pass of the target critic.
 
-        :return: ``[B, K]`` bootstrap Q-values and ``[B, K]`` ``q_taken`` (``None`` without ``q_rows``),
-            NaN outside their rows
+        :return: the bootstrap Q-values ``[n]`` (in the order of ``v_index``) and ``q_taken`` ``[B, K]`` (``None``
+            without ``q_rows``, NaN outside them)
         """
-        obs_rows, action_rows = [data.next_observations[v_rows]], [next_actions]
+        obs_rows, action_rows = [take_rows(data.next_observations, v_index)], [next_actions]
+        q_index = None
         if q_rows is not None:
-            obs_rows.append(data.observations[q_rows])
-            action_rows.append(data.actions[q_rows])
+            q_index = flat_rows(q_rows)
+            obs_rows.append(take_rows(data.observations, q_index))
+            action_rows.append(take_rows(data.actions, q_index))
         q_values = th.cat(self.critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
         q_min = th.min(q_values, dim=1).values
         n_bootstrap = next_actions.shape[0]
-        next_q = scatter_rows(v_rows, q_min[:n_bootstrap])
-        q_taken = None if q_rows is None else scatter_rows(q_rows, q_min[n_bootstrap:])
-        return next_q, q_taken
+        q_taken = None if q_index is None else put_rows(tuple(q_rows.shape), q_index, q_min[n_bootstrap:])
+        return q_min[:n_bootstrap], q_taken
 
 
 def check_behaviour_noise(operator: str | TraceOperator, action_noise: ActionNoise | None) -> None:

@@ -12,7 +12,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import successor_to_step
+from sb3_t4.algorithms.base import flat_rows, put_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
@@ -100,27 +100,30 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         assert ent_coef is not None, "SAC's target needs the entropy coefficient"
         op = self.trace_operator
         mask = data.mask > 0  # [B, K]
+        shape = (mask.shape[0], mask.shape[1])
         log_pi = None
         params = None
         if op.reads_target_policy:
-            mean, log_std, _ = self.actor.get_action_dist_params(data.next_observations[mask])  # [n_valid, d]
+            valid = flat_rows(mask)  # the valid rows i, flat
+            mean, log_std, _ = self.actor.get_action_dist_params(take_rows(data.next_observations, valid))  # [n_valid, d]
             dist = self.actor.action_dist.proba_distribution(mean, log_std)
-            successor_actions = th.roll(data.actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
-            log_pi = successor_to_step(mask, dist.log_prob(successor_actions))
+            successor_actions = take_rows(data.actions, (valid + 1).clamp(max=mask.numel() - 1))  # a_{i+1} beside s_{i+1}
+            log_pi = put_successors(shape, valid, dist.log_prob(successor_actions))
             params = (mean, log_std)
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
         v_rows, q_rows = self._target_rows(traces.coefs)
+        v_index = flat_rows(v_rows)
 
         if params is None:
             # (with gSDE, dist_kwargs carries the latent features of these rows)
-            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(data.next_observations[v_rows])
+            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(take_rows(data.next_observations, v_index))
         else:
-            keep = v_rows[mask]
+            keep = v_rows.reshape(-1)[valid]  # the bootstrap rows among the valid ones
             mean_v, log_std_v, dist_kwargs = params[0][keep], params[1][keep], {}
         next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
-        next_values, q_taken = self._target_critic_rows(data, v_rows, next_actions, q_rows)
-        next_values[v_rows] -= ent_coef * next_log_prob
+        bootstrap, q_taken = self._target_critic_rows(data, v_index, next_actions, q_rows)
+        next_values = put_rows(shape, v_index, bootstrap - ent_coef * next_log_prob)
         return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:

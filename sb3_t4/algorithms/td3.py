@@ -12,7 +12,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import successor_to_step
+from sb3_t4.algorithms.base import flat_rows, put_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import clipped_gaussian_log_prob
@@ -101,26 +101,30 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         """
         op = self.trace_operator
         mask = data.mask > 0  # [B, K]
+        shape = (mask.shape[0], mask.shape[1])
         log_pi = None
         target_means = None
         if op.reads_target_policy:
-            target_means = self.actor_target(data.next_observations[mask])  # [n_valid, d]
-            successor_actions = th.roll(data.actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
-            log_pi = successor_to_step(
-                mask, clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
+            valid = flat_rows(mask)  # the valid rows i, flat
+            target_means = self.actor_target(take_rows(data.next_observations, valid))  # [n_valid, d]
+            successor_actions = take_rows(data.actions, (valid + 1).clamp(max=mask.numel() - 1))  # a_{i+1} beside s_{i+1}
+            log_pi = put_successors(
+                shape, valid, clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
             )
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
         v_rows, q_rows = self._target_rows(traces.coefs)
+        v_index = flat_rows(v_rows)
 
         if target_means is None:
-            means_v = self.actor_target(data.next_observations[v_rows])
+            means_v = self.actor_target(take_rows(data.next_observations, v_index))
         else:
-            means_v = target_means[v_rows[mask]]
+            means_v = target_means[v_rows.reshape(-1)[valid]]
         smoothing = th.empty_like(means_v).normal_(0, self.target_policy_noise)
         smoothing = smoothing.clamp(-self.target_noise_clip, self.target_noise_clip)
         next_actions = (means_v + smoothing).clamp(-1, 1)
-        next_values, q_taken = self._target_critic_rows(data, v_rows, next_actions, q_rows)
+        bootstrap, q_taken = self._target_critic_rows(data, v_index, next_actions, q_rows)
+        next_values = put_rows(shape, v_index, bootstrap)
         return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
