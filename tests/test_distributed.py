@@ -6,6 +6,9 @@ tuning with two zoo workers on one journal study.
 Every run is a tiny Pendulum-v1 run (300 steps, a [16] network): the folders that Ray and Slurm leave must have the
 local backend's layout and the same ``evaluations.npz`` (the zoo is deterministic on CPU with one thread). Faults are
 real: the tests kill the process that runs a run (a Ray worker, a submitit job) and interrupt real drivers.
+
+CI (``-m "not slow"``) runs the layout, retry, failure, tuning and error tests; the interrupted drivers, the driver that
+starts its own Ray instance and tuning on Ray start more processes and are marked slow.
 """
 
 from __future__ import annotations
@@ -286,6 +289,7 @@ def test_ray_runs_like_local_retries_a_lost_worker_and_reports_a_failure(tmp_pat
     assert not list(log_dir.rglob("*.incoming"))
 
 
+@pytest.mark.slow
 def test_ray_driver_interrupted_then_resumed_on_a_shared_log_dir(tmp_path, local_runs, ray_address):
     args = [*CLI_RUN, "--log-dir", str(tmp_path / "logs"), "--backend", "ray", "--address", ray_address, "--shared-log-dir"]
     spec = cli_spec()
@@ -333,6 +337,7 @@ def test_slurm_runs_like_local_resubmits_a_lost_job_and_reports_a_failure(tmp_pa
     assert "submitted 3 array task(s) as job" in output
 
 
+@pytest.mark.slow
 def test_slurm_driver_interrupted_then_resumed(tmp_path, local_runs):
     args = [*CLI_RUN, "--log-dir", str(tmp_path / "logs"), "--backend", "slurm", "--slurm-cluster", "local"]
     args += ["--slurm-folder", str(tmp_path / "submitit" / "%j"), "--slurm-time", "0:30:00"]
