@@ -77,3 +77,15 @@ default:
   operator: 'pql'
   cap_length: 5
   lambda_: 0.7
+
+# === DeepMind Control Suite (sb3_t4.envs registers dmc-<domain>-<task>-v0: flat state observations, 1000-step
+# episodes, per-step rewards in [0, 1], so returns in [0, 1000]). Not in the paper, which does not state its DMC
+# settings: the MuJoCo settings above with a warm-up of 5 episodes (5000 steps) instead of 10 ===
+
+dmc-cartpole-swingup_sparse-v0: &dmc-defaults
+  <<: *mujoco-defaults
+  n_timesteps: !!float 5e5
+  learning_starts: 5000
+
+dmc-ball_in_cup-catch-v0:
+  <<: *dmc-defaults

@@ -4,6 +4,7 @@ Benchmarks of sb3_t4 through RL Zoo: run a preset, then analyse its logs.
     python -m sb3_t4.experiments run --preset quick --n-jobs 2            # resumable: finished runs are skipped
     python -m sb3_t4.experiments analyze --log-dir logs/benchmark/quick --out benchmarks/quick
     python -m sb3_t4.experiments list                                     # presets, run counts, estimated cost
+    python -m sb3_t4.experiments discrepancy --model RUN_FOLDER --behaviours uniform pi --out DIR   # Figure 5, bottom
     python -m sb3_t4.experiments run --preset paper --backend ray --address auto     # or --backend slurm
     python -m sb3_t4.experiments tune --algo sac_t4 --env Hopper-v5 --workers 8 --n-trials 10 --steps 100000
 """
@@ -17,6 +18,8 @@ import sys
 from pathlib import Path
 
 from sb3_t4.experiments.backends import BackendError, add_backend_arguments, backend_from_arguments
+from sb3_t4.experiments.discrepancy import add_arguments as discrepancy_arguments
+from sb3_t4.experiments.discrepancy import main as run_discrepancy
 from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
 
 
@@ -62,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
 
     commands.add_parser("list", help="the presets, their run counts and estimated CPU cost")
 
+    discrepancy_arguments(commands.add_parser("discrepancy", help="next-state discrepancy of P^pi and P^beta (Figure 5)"))
+
     from sb3_t4.experiments import tune
 
     tune.add_arguments(commands.add_parser("tune", help="zoo -optimize workers sharing one Optuna study (local, Ray, Slurm)"))
@@ -105,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "tune":
         signal.signal(signal.SIGTERM, _sigterm)
         return tune.main(args)
+    if args.command == "discrepancy":
+        return run_discrepancy(args, argv)
     from sb3_t4.experiments.analysis import analyze as run_analysis
 
     run_analysis(

@@ -213,6 +213,35 @@ def _hopper_ablation(caps: Sequence[int] = (3, 10, 20)) -> tuple[Variant, ...]:
     return tuple(variants)
 
 
+#: The sparse preset's task: DeepMind Control's cartpole swing-up with a sparse reward (sb3_t4.envs; 1000-step episodes,
+#: reward 1 only while the pole is upright and the cart centred, returns in [0, 1000]).
+SPARSE_ENV = "dmc-cartpole-swingup_sparse-v0"
+
+#: The paper's Figure 5 (top) comparison: T4 against Peng's Q(lambda) and n-step (SB3's own n_steps=5), plus one-step SAC.
+SPARSE_VARIANTS = ("sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling")
+
+#: Figure 5 (top) sized for about an hour with 2 workers on a 2-core CPU (see its description).
+SPARSE = Preset(
+    name="sparse",
+    description=(
+        "The paper's Figure 5 (top), sparse-reward control: DeepMind Control's cartpole swingup_sparse "
+        f"({SPARSE_ENV}, pip install 'sb3_t4[dmc]') with the packaged DMC hyperparameters (the MuJoCo Tables 2-3 "
+        "settings, learning_starts 5000), 40k env steps (40 episodes), 3 seeds, evaluation every 2500 steps (5 "
+        "episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-T4 with each proxy; every variant with torch's fused "
+        "Adam. 15 runs, about an hour with 2 workers on an otherwise idle 2-core CPU (DMC steps cost as much as Hopper's)."
+    ),
+    variants=tuple(v for v in _operators("sac") if v.name in SPARSE_VARIANTS),
+    envs=(
+        EnvBudget(
+            SPARSE_ENV, steps=40_000, eval_freq=2_500, eval_episodes=5, params=_params(policy_kwargs=HOPPER_POLICY_KWARGS)
+        ),
+    ),
+    seeds=(0, 1, 2),
+    t4=("sac_t4", "sac_t4_coupling"),
+    baselines=("sac", "sac_n5", "sac_pql"),
+)
+
+
 def _build_presets() -> dict[str, Preset]:
     """The presets for the operators registered now (``quick`` and ``paper`` include every registered operator)."""
     quick_variants = _operators("sac")
@@ -274,6 +303,7 @@ def _build_presets() -> dict[str, Preset]:
             envs=(HOPPER_BUDGET,),
             seeds=(0, 1, 2),
         ),
+        "sparse": SPARSE,
         "paper": Preset(
             name="paper",
             description=(

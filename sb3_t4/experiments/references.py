@@ -9,6 +9,10 @@ Reference scores for min-max normalisation, ``(score - random) / (expert - rando
   expert score is stated: Pendulum-v1 uses RL Zoo's benchmark of its SAC agent (``benchmark.md``: -156.995 +- 88.714
   over 750 episodes, 20k training steps); InvertedPendulum-v5 uses its maximum return, 1000 (reward 1 per step,
   episodes truncated at 1000 steps; RL Zoo's benchmark has no SAC InvertedPendulum entry).
+- DeepMind Control (``dmc-<domain>-<task>-v0`` of :mod:`sb3_t4.envs`): the random score is measured, and the expert score
+  is the maximum return, 1000 (the suite's rewards lie in [0, 1] per step and its episodes last 1000 steps). It is an
+  upper bound that no policy reaches on swingup_sparse or catch, whose first steps (the swing-up, the ball's fall)
+  earn nothing, so a normalised score near 0.8-0.9 is already close to optimal there.
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ REFERENCES: dict[str, Reference] = {
     ),
     "InvertedPendulum": Reference(None, 1000.0, "measured: uniform-random policy", "maximum return (1000 steps x reward 1)"),
 }
+_DMC_MAX = "maximum return of the DeepMind Control Suite (1000 steps x reward at most 1)"
+for _task in ("cartpole-swingup_sparse", "ball_in_cup-catch"):
+    REFERENCES[f"dmc-{_task}"] = Reference(None, 1000.0, "measured: uniform-random policy", _DMC_MAX)
 
 
 def family(env_id: str) -> str:
@@ -59,6 +66,8 @@ def reference_for(env_id: str) -> Reference | None:
 def measure_random(env_id: str, episodes: int = 100, seed: int = 0) -> tuple[float, float]:
     """Mean and standard deviation of the return of a uniform-random policy over ``episodes`` episodes."""
     import gymnasium as gym
+
+    import sb3_t4.envs  # noqa: F401  (registers the DeepMind Control ids)
 
     env = gym.make(env_id)
     env.action_space.seed(seed)

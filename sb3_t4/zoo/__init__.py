@@ -34,7 +34,7 @@ import functools
 import inspect
 from typing import Any
 
-from sb3_t4 import operators
+from sb3_t4 import envs, operators
 from sb3_t4.zoo.algorithms import (
     BACKBONES,
     ZOO_ALGOS,
@@ -129,6 +129,7 @@ def register() -> None:
         hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = named(sample_params, algo, "sample")
         hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = named(convert_params, algo, "convert")
     _patch_experiment_manager(exp_manager.ExperimentManager)
+    envs.register_envs()  # the DeepMind Control ids (dmc-<domain>-<task>-v0; dm_control is imported only by make)
     patch_get_model_path(utils)
     patch_parallel_train_callback(callbacks.ParallelTrainCallback)
     if _register_again not in operators.REGISTRATION_LISTENERS:
