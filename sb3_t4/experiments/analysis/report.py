@@ -311,7 +311,7 @@ def learning_curves_section(ctx: Context) -> None:
     wall_rows = _mean_curves(ctx, _mean_wall_times, "wall_minutes")
     if wall_rows:
         ctx.writer.csv("learning_curves_wall.csv", wall_rows)
-        title = "Learning curves against wall-clock time (mean time of each evaluation over seeds; 95% bootstrap band)"
+        title = "Learning curves against wall-clock time\n(mean time of each evaluation over seeds; 95% bootstrap band)"
         figures.learning_curves_figure(ctx, wall_rows, "wall_minutes", "learning_curves_wall.png", "wall-clock minutes", title)
 
 
