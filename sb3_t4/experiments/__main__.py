@@ -4,9 +4,9 @@ Benchmarks of sb3_t4 through RL Zoo: run a preset, then analyse its logs.
     python -m sb3_t4.experiments run --preset quick --n-jobs 2            # resumable: finished runs are skipped
     python -m sb3_t4.experiments analyze --log-dir logs/benchmark/quick --out benchmarks/quick
     python -m sb3_t4.experiments list                                     # presets, run counts, estimated cost
-    python -m sb3_t4.experiments discrepancy --model RUN_FOLDER --behaviours uniform pi --out DIR   # Figure 5, bottom
     python -m sb3_t4.experiments run --preset paper --backend ray --address auto     # or --backend slurm
     python -m sb3_t4.experiments tune --algo sac_t4 --env Hopper-v5 --workers 8 --n-trials 10 --steps 100000
+    python -m sb3_t4.experiments discrepancy --model RUN_FOLDER --behaviours uniform pi --out DIR   # Figure 5, bottom
 """
 
 from __future__ import annotations
@@ -57,27 +57,42 @@ def main(argv: list[str] | None = None) -> int:
     analyze = commands.add_parser("analyze", help="report, CSVs and PNGs from the run folders (any subset)")
     analyze.add_argument("--log-dir", default="logs/benchmark", help="a folder holding run folders (searched recursively)")
     analyze.add_argument("--out", default="reports/benchmark", help="where report.md, the CSVs and PNGs go")
-    analyze.add_argument("--preset", help="only runs of this preset (default: every preset found)")
+    analyze.add_argument(
+        "--preset", nargs="+", help="only runs of these presets (default: every preset found), e.g. hopper hopper-ablation"
+    )
     analyze.add_argument("--reps", type=int, default=2000, help="bootstrap resamples for the CIs")
     analyze.add_argument("--random-episodes", type=int, default=100, help="episodes of the uniform-random reference")
     analyze.add_argument("--title", default=None)
     analyze.add_argument("--notes", type=Path, help="a Markdown file inserted at the top of the report")
 
-    commands.add_parser("list", help="the presets, their run counts and estimated CPU cost")
-
-    discrepancy_arguments(commands.add_parser("discrepancy", help="next-state discrepancy of P^pi and P^beta (Figure 5)"))
+    listing = commands.add_parser("list", help="the presets, their run counts and their cost (measured where possible)")
+    listing.add_argument("--log-dir", default="logs/benchmark", help="where finished runs are looked for")
+    listing.add_argument("--workers", type=int, default=2, help="workers assumed for the wall time of what is left")
 
     from sb3_t4.experiments import tune
 
     tune.add_arguments(commands.add_parser("tune", help="zoo -optimize workers sharing one Optuna study (local, Ray, Slurm)"))
 
+    discrepancy_arguments(commands.add_parser("discrepancy", help="next-state discrepancy of P^pi and P^beta (Figure 5)"))
+
     args = parser.parse_args(argv)
     command_line = "python -m sb3_t4.experiments " + " ".join(shlex.quote(arg) for arg in argv)
     if args.command == "list":
+        from sb3_t4.experiments.cost import measured_cost
+
         for name, preset in PRESETS.items():
             cost = estimate_cost(preset)
             print(f"{name}: {cost['runs']} runs, {cost['env_steps']:.3g} env steps, ~{cost['core_hours']:.3g} CPU core-hours")
             print(f"    {preset.description}")
+            found = measured_cost(preset, args.log_dir)
+            if found.finished or found.measured_runs:
+                print(
+                    f"    under {args.log_dir}: {found.finished}/{found.runs} finished "
+                    f"({found.done_core_hours:.2f} core-hours); left: {found.measured_core_hours:.2f} core-hours "
+                    f"at measured speeds ({found.measured_runs} runs) + "
+                    f"{found.assumed_core_hours:.2f} at speed.md's ({found.assumed_runs} runs), "
+                    f"~{found.wall_hours(args.workers):.2f} h with {args.workers} workers"
+                )
         return 0
     if args.command == "run":
         from sb3_t4.experiments.runner import run_preset

@@ -10,9 +10,9 @@ one-step ``sac``/``td3`` baselines take the same entry with the trace keys remov
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
-from sb3_t4.operators import DISAGREEMENTS, OPERATORS, operator_options, operator_order
+from sb3_t4.operators import DISAGREEMENTS, OPERATORS, RegistryView, operator_options, operator_order
 
 __all__ = ["PRESETS", "EnvBudget", "Preset", "Variant", "cap_variants", "estimate_cost", "get_preset"]
 
@@ -295,12 +295,14 @@ def _build_presets() -> dict[str, Preset]:
         "hopper-ablation": Preset(
             name="hopper-ablation",
             description=(
-                "Cap-length ablation on Hopper-v5 (Figure 1a): K in {3, 10, 20} for SAC-T4 (paper proxy), SAC-PQL and SB3's "
-                "SAC n_steps=K, the hopper preset's budget and hyperparameters, 3 seeds; K=5 comes from the hopper runs "
-                "(analyse both presets together)."
+                "Cap-length ablation on Hopper-v5 (Figure 1a): K in {3, 10, 20} for SAC-T4 (paper proxy), SAC-PQL and "
+                "SB3's SAC n_steps=K, the hopper preset's hyperparameters, 3 seeds, 30k env steps (at 40k, `list` priced it "
+                "at ~6.3 core-hours from the first finished hopper runs, with T4 and PQL at K/5 times their K=5 cost); "
+                "K=5 comes from the hopper runs, read at 30k steps (analyse both presets together: the ablation compares "
+                "every K at the shortest budget)."
             ),
             variants=_hopper_ablation(),
-            envs=(HOPPER_BUDGET,),
+            envs=(dataclasses.replace(HOPPER_BUDGET, steps=30_000),),
             seeds=(0, 1, 2),
         ),
         "sparse": SPARSE,
@@ -321,21 +323,8 @@ def _build_presets() -> dict[str, Preset]:
     }
 
 
-class _LivePresets(Mapping[str, Preset]):
-    """The presets as a read-only mapping rebuilt on access, so that it follows the operator registry."""
-
-    def __getitem__(self, name: str) -> Preset:
-        return _build_presets()[name]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(_build_presets())
-
-    def __len__(self) -> int:
-        return len(_build_presets())
-
-
 #: Preset name -> preset.
-PRESETS: Mapping[str, Preset] = _LivePresets()
+PRESETS: Mapping[str, Preset] = RegistryView(_build_presets, "PRESETS")
 
 #: The paper preset's cap ablation runs on Hopper only (Figure 1a); the runner skips these variants elsewhere.
 ENV_ONLY: dict[str, dict[str, tuple[str, ...]]] = {

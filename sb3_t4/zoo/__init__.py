@@ -129,9 +129,9 @@ def register() -> None:
         hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = named(sample_params, algo, "sample")
         hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = named(convert_params, algo, "convert")
     _patch_experiment_manager(exp_manager.ExperimentManager)
-    envs.register_envs()  # the DeepMind Control ids (dmc-<domain>-<task>-v0; dm_control is imported only by make)
     patch_get_model_path(utils)
     patch_parallel_train_callback(callbacks.ParallelTrainCallback)
+    envs.register_envs()  # the DeepMind Control ids (dmc-<domain>-<task>-v0; dm_control is imported only by make)
     if _register_again not in operators.REGISTRATION_LISTENERS:
         operators.REGISTRATION_LISTENERS.append(_register_again)
 
