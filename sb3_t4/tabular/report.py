@@ -618,6 +618,36 @@ def _section_notes(results: dict[str, Any], config: LabConfig) -> list[str]:
     return lines
 
 
+def _section_theorem1_search(out: Path) -> list[str]:
+    """
+    A summary of the wider Theorem 1 search (:mod:`sb3_t4.tabular.theorem1`) when its ``theorem1_search.csv`` is in
+    ``out``: its counts by kind of p, read from that file, and a link to its report.
+    """
+    path = out / "theorem1_search.csv"
+    if not path.is_file():
+        return []
+    frame = pd.read_csv(path)
+    totals = frame.groupby("kind")[["conditions", "violations", "not_contraction"]].sum()
+    rows = [[kind, int(r["conditions"]), int(r["violations"]), int(r["not_contraction"])] for kind, r in totals.iterrows()]
+    worst = frame.loc[frame["ratio"].idxmax()]
+    return [
+        "### Theorem 1 beyond this grid",
+        "",
+        "The grid above has mostly deterministic targets (xi = 1) and gamma >= 0.3. `python -m sb3_t4.tabular.theorem1 "
+        f"--out {out}` searches small random MDPs with stochastic targets, the state-level p of Eq. (7) and both "
+        "proxies, over many discounts and trace decays, with the untruncated operator of Eq. (6). Counts over its "
+        "instances where Eq. (8) holds (from `theorem1_search.csv`):",
+        "",
+        _table(["p", "Eq. 8 holds", "||M||_inf > eta", "Eq. 8 holds and ||M||_inf >= 1"], rows),
+        "",
+        f"Largest ratio ||M||_inf / eta: {_n(float(worst['ratio']))} ({worst['kind']} p, target `{worst['target']}`, "
+        f"behaviour `{worst['behaviour']}`, gamma = {_n(float(worst['gamma']))}). Reproducible examples with an "
+        "independent recheck, the counts by discount and by pair, and the step of the proof that lets the violations "
+        "through: [theorem1.md](theorem1.md).",
+        "",
+    ]
+
+
 def write_summary(
     config: LabConfig,
     results: dict[str, Any],
@@ -652,6 +682,7 @@ def write_summary(
         lines += _section_meeting(setups, results["meeting"], config)
     if "operators" in results:
         lines += _section_operators(setups, results["operators"], config)
+        lines += _section_theorem1_search(out)
     if "evaluation" in results:
         lines += _section_evaluation(setups, results["evaluation"], config)
     lines += _section_notes(results, config)
