@@ -239,13 +239,14 @@ class SequenceReplayBuffer(ReplayBuffer):
         before_head = offsets[None, :] < available[:, None]  # [B, K]
 
         # Transition j belongs to the segment if no episode ended at transitions 0 .. j-1
-        dones = self.dones[indices, envs] > 0  # [B, K], termination or truncation
+        done_values = self.dones[indices, envs]  # [B, K], termination or truncation
+        dones = done_values > 0
         ended_before = np.zeros_like(dones)
         ended_before[:, 1:] = np.cumsum(dones[:, :-1], axis=1) > 0
         mask = before_head & ~ended_before  # [B, K], a prefix with mask[:, 0] = True
 
         observations, next_observations = self._segment_observations(indices, envs, env)
-        terminations = self.dones[indices, envs] * (1.0 - self.timeouts[indices, envs])  # [B, K]
+        terminations = done_values * (1.0 - self.timeouts[indices, envs])  # [B, K]
 
         return SequenceSamples(
             observations=observations,

@@ -102,24 +102,38 @@ def _backward(
     terminations: th.Tensor,
     lengths: th.Tensor,
     gamma: float,
-    last_value: Callable[[int], th.Tensor],
-    continue_value: Callable[[int, th.Tensor], th.Tensor],
+    next_values: th.Tensor,
+    offset: th.Tensor | None,
+    slope: th.Tensor | float,
 ) -> th.Tensor:
     """
-    Shared backward recursion ``G_i = r_i + gamma * (1 - term_i) * X_i``.
+    The backward recursion ``G_i = r_i + gamma * (1 - term_i) * X_i`` shared by every built-in operator, with
+    ``X_i = V_i`` at the last valid step (``i + 1 >= L``) and ``X_i = offset_i + slope_i * G_{i+1}`` before it,
+    evaluated in closed form: ``G_0 = sum_i w_i a_i`` with ``a_i = r_i + gamma (1 - term_i) x_i``,
+    ``x_i`` = ``V_i`` at the last step and ``offset_i`` before it, and ``w_i`` the product of the
+    ``b_j = gamma (1 - term_j) slope_j`` (0 at the last step) for ``j < i``.
 
-    ``X_i`` is ``last_value(i)`` where ``i + 1 >= L`` and ``continue_value(i, G_{i+1})``
-    otherwise. Entries past the valid length may hold anything: they are only ever
-    discarded by ``torch.where``.
+    Entries with zero weight are selected away with ``torch.where``, never multiplied, so NaN in the
+    rows an operator does not read (past the valid length, behind a zero trace or a termination)
+    cannot leak into the target.
+
+    :param offset: ``[B, K]`` (``None``: 0)
+    :param slope: ``[B, K]`` or a scalar
+    :return: ``[B]``
     """
     horizon = rewards.shape[1]
-    g = th.zeros_like(rewards[:, 0])
-    for i in reversed(range(horizon)):
-        x = last_value(i)
-        if i + 1 < horizon:
-            x = th.where(lengths > i + 1, continue_value(i, g), x)
-        g = rewards[:, i] + gamma * th.where(terminations[:, i] > 0, th.zeros_like(x), x)
-    return g
+    index = th.arange(horizon, device=rewards.device)
+    continues = index[None, :] + 1 < lengths[:, None]  # [B, K]: X_i continues into G_{i+1}
+    terminal = terminations > 0
+    if offset is None:
+        offset = th.zeros_like(next_values)
+    if not isinstance(slope, th.Tensor):
+        slope = th.full_like(rewards, slope)
+    x = th.where(continues, offset, next_values)
+    a = rewards + gamma * th.where(terminal, 0.0, x)
+    step = th.where(continues & ~terminal, gamma * slope, 0.0)  # b_i, as a [B, K] tensor
+    weights = th.cumprod(th.cat([th.ones_like(step[:, :1]), step[:, :-1]], dim=1), dim=1)
+    return th.where(weights != 0, weights * a, 0.0).sum(dim=1)
 
 
 def one_step_return(rewards: th.Tensor, terminations: th.Tensor, next_values: th.Tensor, gamma: float) -> th.Tensor:
@@ -131,8 +145,7 @@ def one_step_return(rewards: th.Tensor, terminations: th.Tensor, next_values: th
     :param next_values: ``[B, K]`` (only column 0 is read)
     :return: ``[B]``
     """
-    v = next_values[:, 0]
-    return rewards[:, 0] + gamma * th.where(terminations[:, 0] > 0, th.zeros_like(v), v)
+    return rewards[:, 0] + gamma * th.where(terminations[:, 0] > 0, 0.0, next_values[:, 0])
 
 
 def nstep_return(
@@ -145,8 +158,7 @@ def nstep_return(
 
     :return: ``[B]``
     """
-    lengths = valid_lengths(mask)
-    return _backward(rewards, terminations, lengths, gamma, lambda i: next_values[:, i], lambda i, g: g)
+    return _backward(rewards, terminations, valid_lengths(mask), gamma, next_values, None, 1.0)
 
 
 def peng_return(
@@ -162,18 +174,9 @@ def peng_return(
 
     :return: ``[B]``
     """
-    lengths = valid_lengths(mask)
-    if lambda_ == 0.0:
-        # X_i = V_i: G_{i+1} is never read (0 * NaN would otherwise leak into the target)
-        return _backward(rewards, terminations, lengths, gamma, lambda i: next_values[:, i], lambda i, g: next_values[:, i])
-    return _backward(
-        rewards,
-        terminations,
-        lengths,
-        gamma,
-        lambda i: next_values[:, i],
-        lambda i, g: (1.0 - lambda_) * next_values[:, i] + lambda_ * g,
-    )
+    # (with lambda = 0, X_i = V_i and G_{i+1} gets weight 0: it is selected away, never multiplied)
+    offset = next_values if lambda_ == 0.0 else (1.0 - lambda_) * next_values
+    return _backward(rewards, terminations, valid_lengths(mask), gamma, next_values, offset, lambda_)
 
 
 def trace_return(
@@ -195,14 +198,15 @@ def trace_return(
     :param traces: ``[B, K]`` ``c_j`` (column 0 unused)
     :return: ``[B]``
     """
-    lengths = valid_lengths(mask)
-
-    def corrected(i: int, g: th.Tensor) -> th.Tensor:
-        c = traces[:, i + 1]
-        v = next_values[:, i]
-        return th.where(c > 0, v + c * (g - q_taken[:, i + 1]), v)
-
-    return _backward(rewards, terminations, lengths, gamma, lambda i: next_values[:, i], corrected)
+    # X_i = V_i + c_{i+1} (G_{i+1} - Q_{i+1}) = (V_i - c_{i+1} Q_{i+1}) + c_{i+1} G_{i+1} where c_{i+1} > 0, else V_i
+    successor = th.cat([traces[:, 1:], th.zeros_like(traces[:, :1])], dim=1)  # c_{i+1} beside row i
+    corrected = successor > 0
+    if q_taken is None:
+        raise ValueError("trace_return reads q_taken")
+    q_next = th.cat([q_taken[:, 1:], th.zeros_like(q_taken[:, :1])], dim=1)
+    offset = th.where(corrected, next_values - successor * q_next, next_values)
+    slope = th.where(corrected, successor, 0.0)
+    return _backward(rewards, terminations, valid_lengths(mask), gamma, next_values, offset, slope)
 
 
 def _log_ratio(log_pi: th.Tensor, log_mu: th.Tensor) -> th.Tensor:
@@ -212,9 +216,9 @@ def _log_ratio(log_pi: th.Tensor, log_mu: th.Tensor) -> th.Tensor:
 
 def _later_valid(mask: th.Tensor) -> th.Tensor:
     """``[B, K]`` bool: valid entries with index ``j >= 1`` (where traces live)."""
-    lengths = valid_lengths(mask)
-    index = th.arange(mask.shape[1], device=mask.device)
-    return (index >= 1) & (index < lengths[:, None])
+    later = th.cumprod(mask > 0, dim=1) > 0  # the leading ones of the mask
+    later[:, 0] = False
+    return later
 
 
 def retrace_traces(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tensor, lambda_: float) -> th.Tensor:
@@ -224,7 +228,7 @@ def retrace_traces(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tensor, lambda
     :return: ``[B, K]``, 0 at column 0 and past the valid length
     """
     ratio = th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
-    return th.where(_later_valid(mask), lambda_ * ratio, th.zeros_like(ratio))
+    return th.where(_later_valid(mask), lambda_ * ratio, 0.0)
 
 
 def disagreement_probability(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tensor, kind: str = "paper") -> th.Tensor:
@@ -236,12 +240,17 @@ def disagreement_probability(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tens
 
     :return: ``[B, K]`` in ``[0, 1]``, 0 at column 0 and past the valid length
     """
+    return _disagreement(log_pi, log_mu, _later_valid(mask), kind)
+
+
+def _disagreement(log_pi: th.Tensor, log_mu: th.Tensor, later: th.Tensor, kind: str) -> th.Tensor:
+    # disagreement_probability given the later-valid mask
     if kind == "paper":
         p = 1.0 - th.exp(th.clamp(th.minimum(log_mu, log_pi), max=0.0))
     else:
         check_disagreement(kind)
         p = 1.0 - th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
-    return th.where(_later_valid(mask), p, th.zeros_like(p))
+    return th.where(later, p, 0.0)
 
 
 def discount_horizon(gamma: float) -> float:
@@ -265,14 +274,20 @@ def t4_traces(
     :param uniform: ``[B, K]`` draws from ``U(0, 1)``
     :return: traces ``[B, K]`` and ``K_hat`` ``[B]`` (int64)
     """
-    disagree = _later_valid(mask) & (uniform < p)
-    # T = 1 + number of leading disagreements A_1, A_2, ...; A_j = 0 past L, so T <= L.
-    meeting = 1 + th.cumprod(disagree[:, 1:].long(), dim=1).sum(dim=1)
-    k_hat = meeting if math.isinf(horizon) else th.clamp(meeting, max=int(horizon))
-    k_hat = th.clamp(k_hat, min=1)
-    index = th.arange(mask.shape[1], device=mask.device)
-    active = (index >= 1) & (index < k_hat[:, None])
-    traces = th.where(active, th.full_like(p, lambda_), th.zeros_like(p))
+    return _truncate(p, _later_valid(mask), uniform, lambda_, horizon)
+
+
+def _truncate(
+    p: th.Tensor, later: th.Tensor, uniform: th.Tensor, lambda_: float, horizon: float
+) -> tuple[th.Tensor, th.Tensor]:
+    # t4_traces given the later-valid mask
+    disagree = later & (uniform < p)
+    # A_j = 0 past L, so the run of leading disagreements A_1, A_2, ... stops by L: T = 1 + its length <= L.
+    running = th.cumprod(disagree[:, 1:], dim=1) > 0  # [B, K - 1]: j < T
+    if not math.isinf(horizon) and horizon < p.shape[1]:
+        running[:, max(int(horizon) - 1, 0) :] = False  # j < H
+    k_hat = 1 + running.sum(dim=1)
+    traces = th.cat([th.zeros_like(p[:, :1]), running.to(p.dtype) * lambda_], dim=1)
     return traces, k_hat
 
 
@@ -408,6 +423,7 @@ class TraceOperator(ABC):
         mask: th.Tensor,
         next_values: th.Tensor,
         q_taken: th.Tensor | None = None,
+        lengths: th.Tensor | None = None,
     ) -> TraceResult:
         """
         The :class:`TraceResult` of segments whose traces are already drawn (the second half of
@@ -416,6 +432,8 @@ class TraceOperator(ABC):
         ``next_values`` and ``q_taken`` may carry a trailing dimension ``N`` (``[B, K, N]``, e.g. the
         quantiles of a distributional critic): each of the ``N`` columns is then a target of its own,
         all sharing the segment's rewards and traces, and ``targets`` is ``[B, N]``.
+
+        :param lengths: ``effective_lengths(traces.coefs)`` when the caller has it already (it is computed otherwise)
         """
         if next_values.dim() == 2:
             targets = self.returns(rewards, terminations, mask, next_values, q_taken, traces.coefs)
@@ -437,7 +455,9 @@ class TraceOperator(ABC):
                 per_column(traces.coefs),
             )
             targets = flat.reshape(batch, n)
-        return TraceResult(targets, effective_lengths(traces.coefs), traces.coefs, traces.disagreement)
+        if lengths is None:
+            lengths = effective_lengths(traces.coefs)
+        return TraceResult(targets, lengths, traces.coefs, traces.disagreement)
 
     def targets(
         self, *args: th.Tensor | th.Generator | None, **kwargs: th.Tensor | th.Generator | None
@@ -673,12 +693,13 @@ class T4(TraceOperator):
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         self._require(log_pi=log_pi, log_mu=log_mu)
-        p = disagreement_probability(log_pi, log_mu, mask, self.disagreement)  # type: ignore[arg-type]
+        later = _later_valid(mask)
+        p = _disagreement(log_pi, log_mu, later, self.disagreement)  # type: ignore[arg-type]
         if uniform is None:
             uniform = th.rand(p.shape, generator=generator, device=p.device, dtype=p.dtype)
         elif uniform.shape != p.shape:
             raise ValueError(f"uniform has shape {tuple(uniform.shape)}, expected {tuple(p.shape)}")
-        coefs, _ = t4_traces(p, mask, uniform, self.lambda_, self.horizon)
+        coefs, _ = _truncate(p, later, uniform, self.lambda_, self.horizon)
         return Traces(coefs, p)
 
     def __repr__(self) -> str:

@@ -30,7 +30,6 @@ from sb3_t4.operators import (
     check_disagreement,
     check_lambda,
     effective_lengths,
-    later_valid,
     make_operator,
     operator_class,
 )
@@ -324,54 +323,51 @@ class MultiStepMixin(_Host):
         :return: the operator's result; ``targets`` is ``[B]``, or ``[B, N]`` for a critic with ``N`` quantiles
         """
 
-    def _target_rows(self, traces: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+    def _target_rows(self, traces: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
         """
         Which rows the operator will read: ``next_values`` at ``i < E`` (only ``i = E - 1``
         when the operator bootstraps at the last step only) and ``q_taken`` at ``1 <= j < E``,
-        with ``E`` the effective length. Both ``[B, K]`` bool.
+        with ``E`` the effective length. Both ``[B, K]`` bool, then ``E`` ``[B]`` (for
+        :meth:`~sb3_t4.operators.TraceOperator.complete`).
         """
+        reads_q = "q_taken" in self.trace_operator.reads
+        if traces.shape[1] == 1:  # one-transition segments (one_step): E = 1, one bootstrap row, no q_taken row
+            rows = th.ones(traces.shape, dtype=th.bool, device=traces.device)
+            return rows, (~rows if reads_q else None), th.ones(traces.shape[0], dtype=th.long, device=traces.device)
         lengths = effective_lengths(traces)  # [B]
         index = th.arange(traces.shape[1], device=traces.device)[None, :]  # [1, K]
         if self.trace_operator.bootstrap_all:
             v_rows = index < lengths[:, None]
         else:
             v_rows = index == (lengths[:, None] - 1)
-        q_rows = None
-        if "q_taken" in self.trace_operator.reads:
-            q_rows = (index >= 1) & (index < lengths[:, None])
-        return v_rows, q_rows
+        q_rows = (index >= 1) & (index < lengths[:, None]) if reads_q else None
+        return v_rows, q_rows, lengths
 
     def _reset_trace_stats(self) -> None:
         # Running sums over the gradient steps of one train() call, kept as tensors (no device sync per step):
-        # [sum of lengths, segments, sum of traces, trace entries, sum of p, p entries]
+        # [sum of lengths, sum of traces, trace entries(, sum of p)] over the valid j >= 1, and the segment count
         self._trace_stats: th.Tensor | None = None
+        self._trace_segments = 0
 
     def _accumulate_trace_stats(self, result: TraceResult, mask: th.Tensor) -> None:
-        later = later_valid(mask).to(result.traces.dtype)
-        n_later = later.sum()
-        p_sum = (result.disagreement * later).nansum() if result.disagreement is not None else th.zeros_like(n_later)
-        p_count = n_later if result.disagreement is not None else th.zeros_like(n_later)
-        stats = th.stack(
-            [
-                result.lengths.sum().to(n_later.dtype),
-                th.tensor(float(result.lengths.numel()), dtype=n_later.dtype, device=n_later.device),
-                (result.traces * later).sum(),
-                n_later,
-                p_sum,
-                p_count,
-            ]
-        )
+        # Traces and p are zero at column 0 and past the valid length (the traces() contract), so their plain sums
+        # are the sums over the valid j >= 1; the buffer's mask is a prefix of ones, so there are sum(mask) - B of them.
+        columns = [result.lengths.sum().to(result.traces.dtype), result.traces.sum(), mask.sum() - mask.shape[0]]
+        if result.disagreement is not None:
+            columns.append(result.disagreement.nansum())
+        stats = th.stack(columns)
         self._trace_stats = stats if self._trace_stats is None else self._trace_stats + stats
+        self._trace_segments += result.lengths.numel()
 
     def _record_trace_stats(self) -> None:
-        if self._trace_stats is not None:
-            length_sum, segments, coef_sum, coef_count, p_sum, p_count = self._trace_stats.tolist()
-            if segments > 0:
-                self.logger.record("train/trace_length", length_sum / segments)
+        if self._trace_stats is not None and self._trace_segments > 0:
+            sums = self._trace_stats.tolist()  # the one device sync of the train() call
+            length_sum, coef_sum, coef_count = sums[:3]
+            self.logger.record("train/trace_length", length_sum / self._trace_segments)
             if coef_count > 0:
                 self.logger.record("train/trace_coef", coef_sum / coef_count)
-            if p_count > 0:
-                self.logger.record("train/disagreement", p_sum / p_count)
+                if len(sums) > 3:
+                    self.logger.record("train/disagreement", sums[3] / coef_count)
         self._reset_trace_stats()
 
     # ------------------------------------------------------------------ persistence
@@ -393,7 +389,7 @@ class MultiStepMixin(_Host):
             )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_last_log_prob"]
+        return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_trace_segments", "_last_log_prob"]
 
     def save(
         self,
@@ -483,12 +479,17 @@ def take_rows(x: Observations, index: th.Tensor) -> Observations:
     """The entries ``index`` (flat, :func:`flat_rows`) of a ``[B, K, *extra]`` tensor (or dict of them): ``[n, *extra]``."""
     if isinstance(x, DictObs):
         return DictObs({key: take_rows(value, index) for key, value in x.items()})
-    return x.reshape(-1, *x.shape[2:]).index_select(0, index)
+    flat = x.reshape(-1, *x.shape[2:])
+    if index.numel() == flat.shape[0]:  # every row (the indices of flat_rows are sorted and distinct)
+        return flat
+    return flat.index_select(0, index)
 
 
 def put_rows(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
     """``[B, K, *extra]`` holding ``values`` (``[n, *extra]``) at the flat indices ``index`` and NaN elsewhere."""
     batch, horizon = shape
+    if index.numel() == batch * horizon:  # every row, in order
+        return values.reshape(batch, horizon, *values.shape[1:])
     out = th.full((batch * horizon, *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
     out.index_copy_(0, index, values)
     return out.reshape(batch, horizon, *values.shape[1:])

@@ -87,13 +87,13 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         :return: the bootstrap Q-values ``[n]`` (in the order of ``v_index``) and ``q_taken`` ``[B, K]`` (``None``
             without ``q_rows``, NaN outside them)
         """
-        obs_rows, action_rows = [take_rows(data.next_observations, v_index)], [next_actions]
+        obs_rows, action_rows = take_rows(data.next_observations, v_index), next_actions
         q_index = None
         if q_rows is not None:
             q_index = flat_rows(q_rows)
-            obs_rows.append(take_rows(data.observations, q_index))
-            action_rows.append(take_rows(data.actions, q_index))
-        q_values = th.cat(self.critic_target(th.cat(obs_rows), th.cat(action_rows)), dim=1)
+            obs_rows = th.cat([obs_rows, take_rows(data.observations, q_index)])
+            action_rows = th.cat([action_rows, take_rows(data.actions, q_index)])
+        q_values = th.cat(self.critic_target(obs_rows, action_rows), dim=1)
         q_min = th.min(q_values, dim=1).values
         n_bootstrap = next_actions.shape[0]
         q_taken = None if q_index is None else put_rows(tuple(q_rows.shape), q_index, q_min[n_bootstrap:])

@@ -121,7 +121,7 @@ class DiscreteMultiStepMixin(MultiStepMixin):
             bootstrap_all = _gather_actions(values, greedy)  # [n_valid, N]
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
-        v_rows, q_rows = self._target_rows(traces.coefs)
+        v_rows, q_rows, lengths = self._target_rows(traces.coefs)
 
         if needs_all_rows:
             bootstrap = bootstrap_all[v_rows[mask]]
@@ -133,7 +133,7 @@ class DiscreteMultiStepMixin(MultiStepMixin):
         if q_rows is not None:
             assert successor_q is not None
             q_taken = successor_to_step(mask, successor_q)  # [B, K, N]
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
+        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, lengths)
 
 
 def _gather_actions(values: th.Tensor, actions: th.Tensor) -> th.Tensor:

@@ -102,29 +102,31 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         mask = data.mask > 0  # [B, K]
         shape = (mask.shape[0], mask.shape[1])
         log_pi = None
-        params = None
+        dist = None
         if op.reads_target_policy:
             valid = flat_rows(mask)  # the valid rows i, flat
             mean, log_std, _ = self.actor.get_action_dist_params(take_rows(data.next_observations, valid))  # [n_valid, d]
             dist = self.actor.action_dist.proba_distribution(mean, log_std)
             successor_actions = take_rows(data.actions, (valid + 1).clamp(max=mask.numel() - 1))  # a_{i+1} beside s_{i+1}
             log_pi = put_successors(shape, valid, dist.log_prob(successor_actions))
-            params = (mean, log_std)
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
-        v_rows, q_rows = self._target_rows(traces.coefs)
+        v_rows, q_rows, lengths = self._target_rows(traces.coefs)
         v_index = flat_rows(v_rows)
 
-        if params is None:
+        if dist is None:
             # (with gSDE, dist_kwargs carries the latent features of these rows)
             mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(take_rows(data.next_observations, v_index))
+            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
         else:
-            keep = v_rows.reshape(-1)[valid]  # the bootstrap rows among the valid ones
-            mean_v, log_std_v, dist_kwargs = params[0][keep], params[1][keep], {}
-        next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
+            # a~ drawn from the distribution of the valid rows (the one that gave log_pi), kept at the bootstrap rows
+            keep = v_rows.reshape(-1)[valid]
+            all_actions = dist.sample()
+            all_log_prob = dist.log_prob(all_actions, dist.gaussian_actions)
+            next_actions, next_log_prob = all_actions[keep], all_log_prob[keep]
         bootstrap, q_taken = self._target_critic_rows(data, v_index, next_actions, q_rows)
         next_values = put_rows(shape, v_index, bootstrap - ent_coef * next_log_prob)
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
+        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, lengths)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """As :meth:`stable_baselines3.SAC.train`, except the critic target comes from :meth:`_multistep_target`."""

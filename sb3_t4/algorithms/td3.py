@@ -113,7 +113,7 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
             )
         log_mu = data.log_probs if op.reads_behaviour else None
         traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
-        v_rows, q_rows = self._target_rows(traces.coefs)
+        v_rows, q_rows, lengths = self._target_rows(traces.coefs)
         v_index = flat_rows(v_rows)
 
         if target_means is None:
@@ -125,7 +125,7 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         next_actions = (means_v + smoothing).clamp(-1, 1)
         bootstrap, q_taken = self._target_critic_rows(data, v_index, next_actions, q_rows)
         next_values = put_rows(shape, v_index, bootstrap)
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken)
+        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, lengths)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """As :meth:`stable_baselines3.TD3.train`, except the critic target comes from :meth:`_multistep_target`."""
