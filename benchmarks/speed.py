@@ -93,9 +93,11 @@ class Config:
     logger: CaptureLogger | None = None
     learn_s_per_step: list[float] = field(default_factory=list)
     train_s_per_step: list[float] = field(default_factory=list)
+    collect_s_per_step: list[float] = field(default_factory=list)  # learn() with gradient_steps=0: no train() call
     # the SB3 backbone's time per step in the same round: mean of the two runs that bracket it
     learn_ref: list[float] = field(default_factory=list)
     train_ref: list[float] = field(default_factory=list)
+    collect_ref: list[float] = field(default_factory=list)
     # SB3's backbone with its default Adam in the same round (default against default)
     default_ref: list[float] = field(default_factory=list)
 
@@ -164,6 +166,12 @@ def timed_round(config: Config, args: argparse.Namespace) -> None:
     model.train(gradient_steps=args.train_steps, batch_size=config.batch_size)
     config.train_s_per_step.append((time.perf_counter() - start) / args.train_steps)
     logger.capturing = False
+    # acting, log beta, env stepping, storing and logging alone: SB3's learn() skips train() with gradient_steps=0
+    gradient_steps, model.gradient_steps = model.gradient_steps, 0  # type: ignore[attr-defined]
+    start = time.perf_counter()
+    model.learn(args.steps, reset_num_timesteps=False)
+    config.collect_s_per_step.append((time.perf_counter() - start) / args.steps)
+    model.gradient_steps = gradient_steps  # type: ignore[attr-defined]
 
 
 def paired_ratio(values: list[float], reference: list[float]) -> tuple[float, float, float]:
@@ -176,6 +184,16 @@ def paired_ratio(values: list[float], reference: list[float]) -> tuple[float, fl
     ratios = times / np.asarray(reference)
     q25, median, q75 = np.percentile(ratios, [25, 50, 75])
     return float(median), float(q25), float(q75)
+
+
+def paired_difference(values: list[float], reference: list[float]) -> float:
+    """Median over rounds of variant - reference, both measured in the same round (0 for the backbone itself)."""
+    if not reference:
+        return 0.0
+    times = np.asarray(values)
+    if len(times) == 2 * len(reference):
+        times = times.reshape(-1, 2).mean(axis=1)
+    return float(np.median(times - np.asarray(reference)))
 
 
 # ------------------------------------------------------------------------------ profiling
@@ -191,6 +209,7 @@ class Timers:
     def __init__(self) -> None:
         self.total: dict[str, float] = {}
         self.children: dict[str, float] = {}
+        self.rows: dict[str, int] = {}  # rows (first dimension of the first tensor argument) passed to each path
         self._stack: list[str] = []
         self._restore: list[tuple[Any, str, Any]] = []
 
@@ -206,6 +225,9 @@ class Timers:
         @functools.wraps(original)
         def timed(*a: Any, **k: Any) -> Any:
             path = f"{self._stack[-1]} > {label}" if self._stack else label
+            first = a[0] if a else None
+            if isinstance(first, th.Tensor) and first.dim() > 0:
+                self.rows[path] = self.rows.get(path, 0) + int(first.shape[0])
             self._stack.append(path)
             start = time.perf_counter()
             try:
@@ -276,6 +298,21 @@ def instrument(model: BaseAlgorithm, timers: Timers) -> None:
     timers.wrap(operator, "returns", "operator.returns")
 
 
+def op_count(model: BaseAlgorithm, batch_size: int, steps: int) -> float:
+    """Top-level torch (aten) ops per gradient step of ``model.train`` (an op called inside another is not counted)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    steps = min(steps, 20)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.train(gradient_steps=steps, batch_size=batch_size)  # type: ignore[attr-defined]
+    top = [
+        e
+        for e in prof.events()
+        if e.name.startswith("aten::") and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))
+    ]
+    return len(top) / steps
+
+
 def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
     """Where the time of one gradient step goes: method timers and the top torch ops."""
     lines = ["## Profile: where the time of one gradient step goes", ""]
@@ -296,6 +333,7 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
             if not group:
                 continue
             results = []
+            rows_per_segment: list[tuple[str, dict[str, float]]] = []
             for config in group:
                 model = config.model
                 assert model is not None
@@ -314,6 +352,13 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
                 )
                 per["train (other)"] = per["train (wall)"] - top_level
                 results.append((config.name, per))
+                network_rows = {
+                    k: v / args.profile_steps / batch_size
+                    for k, v in timers.rows.items()
+                    if k.endswith(("forward", "get_action_dist_params", "action_log_prob"))
+                }
+                network_rows["torch ops per gradient step"] = op_count(model, batch_size, args.profile_steps)
+                rows_per_segment.append((config.name, network_rows))
             keys: list[str] = []
             for _, per in results:
                 keys += [k for k in per if k not in keys]
@@ -324,6 +369,25 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
             lines.append("|---|" + "---:|" * len(results))
             for k in order:
                 lines.append(f"| {k} | " + " | ".join(f"{per[k]:.3f}" if k in per else "" for _, per in results) + " |")
+            lines.append("")
+            lines.append(
+                f"Work per gradient step, {algo.upper()} batch {batch_size}: network rows per sampled segment "
+                "(rows of the first argument of each network call, divided by the batch size: SB3 puts 1 row per "
+                "segment through each target network, a multi-step target up to K, or 2K - 1 for the critic of "
+                "Retrace and T4) and the number of top-level torch ops of one `train(1)` step (torch.profiler; "
+                "each costs a few microseconds of dispatch on a CPU, whatever its size)."
+            )
+            lines.append("")
+            row_keys: list[str] = []
+            for _, counts in rows_per_segment:
+                row_keys += [k for k in counts if k not in row_keys]
+            lines.append("| network call | " + " | ".join(name for name, _ in rows_per_segment) + " |")
+            lines.append("|---|" + "---:|" * len(rows_per_segment))
+            for k in sorted(row_keys, key=lambda k: (k.startswith("torch"), k)):
+                spec = ".0f" if k.startswith("torch") else ".2f"
+                lines.append(
+                    f"| {k} | " + " | ".join(format(c[k], spec) if k in c else "" for _, c in rows_per_segment) + " |"
+                )
             lines.append("")
 
     # torch op-level view of SACMultiStep t4 and SB3 SAC at the smallest batch
@@ -379,7 +443,9 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         f"- protocol: each model first collects `learning_starts={args.learning_starts}` uniformly random steps "
         f"(untimed), then per repeat `learn({args.steps}, reset_num_timesteps=False)` is timed (env steps/s, includes "
         f"acting, env stepping, storing, and for the multi-step classes computing log beta of every action) and then "
-        f"`train({args.train_steps}, batch_size)` called directly (gradient steps only); {args.repeats} rounds per "
+        f"`train({args.train_steps}, batch_size)` called directly (gradient steps only), then `learn({args.steps})` "
+        "again with `gradient_steps=0` (collection only: SB3's `learn()` then never calls `train()`); "
+        f"{args.repeats} rounds per "
         "backbone and batch size; a round runs SB3's backbone first, the other configurations in a freshly shuffled "
         "order, and the backbone again last; each ratio is the row's time per step over the mean of the two bracketing "
         "backbone runs of the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
@@ -395,8 +461,9 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         "to t4's goal; no goal for TD3 pql); default against default at batch 100: SACMultiStep t4 <= 1.15, "
         'TD3MultiStep t4 <= 1.35; non-train time per env step at most 0.1 ms above SB3\'s (fused) row. "goal met" is '
         "given for the env-steps ratio and for the gradient-step ratio",
-        "- non-train ms/env step: median learn time per env step minus median train time per gradient step (acting, "
-        "env stepping, storing, logging); a difference of medians, so noisy (it can even come out negative)",
+        "- non-train ms/env step: median time per env step of the collection-only chunks (acting, log beta, env "
+        "stepping, storing, logging); *over SB3*: the median over rounds of the row's collection time per step minus "
+        "that of the bracketing SB3 (fused Adam) runs of the same round",
         "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
         "(coef: `train/trace_coef`, p: `train/disagreement`, T4 only)",
         f"- total wall time of the run: {elapsed / 60:.1f} min",
@@ -415,9 +482,8 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         goal = GOALS[config.algo].get(config.key, {}).get(config.batch_size)
         default_ratio, default_q25, default_q75 = paired_ratio(config.learn_s_per_step, config.default_ref)
         default_goal = DEFAULT_GOALS[config.algo].get(config.key) if config.batch_size == 100 else None
-        base = next(c for c in configs if c.algo == config.algo and c.batch_size == config.batch_size and c.key == "base")
-        non_train = float(np.median(config.learn_s_per_step)) - float(np.median(config.train_s_per_step))
-        base_non_train = float(np.median(base.learn_s_per_step)) - float(np.median(base.train_s_per_step))
+        non_train = float(np.median(config.collect_s_per_step))
+        over_sb3 = paired_difference(config.collect_s_per_step, config.collect_ref)
         rows.append(
             dict(
                 algo=config.algo,
@@ -433,10 +499,8 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
                 ratio_grad_step_time_q25=train_q25,
                 ratio_grad_step_time_q75=train_q75,
                 non_train_ms_per_env_step=1000 * non_train,
-                non_train_ms_over_sb3=1000 * (non_train - base_non_train),
-                non_train_goal_met=None
-                if not config.key.startswith(OPERATOR_NAMES)
-                else 1000 * (non_train - base_non_train) <= NON_TRAIN_GOAL_MS,
+                non_train_ms_over_sb3=1000 * over_sb3,
+                non_train_goal_met=None if not config.key.startswith(OPERATOR_NAMES) else 1000 * over_sb3 <= NON_TRAIN_GOAL_MS,
                 goal=goal,
                 goal_met_env_steps=None if goal is None else learn_ratio <= goal,
                 goal_met_grad_steps=None if goal is None else train_ratio <= goal,
@@ -544,10 +608,12 @@ def main(argv: list[str] | None = None) -> None:
             for config in [base, *others, base]:
                 timed_round(config, args)
             learn_ref, train_ref = float(np.mean(base.learn_s_per_step[-2:])), float(np.mean(base.train_s_per_step[-2:]))
+            collect_ref = float(np.mean(base.collect_s_per_step[-2:]))
             default = next(c for c in group if c.key == "base_default")
             for config in others:
                 config.learn_ref.append(learn_ref)
                 config.train_ref.append(train_ref)
+                config.collect_ref.append(collect_ref)
             for config in group:
                 config.default_ref.append(default.learn_s_per_step[-1])
             ordered = sorted(others, key=lambda c: c.key)

@@ -22,8 +22,10 @@ from stable_baselines3.common.noise import (
 
 __all__ = [
     "clipped_gaussian_log_prob",
+    "clipped_gaussian_log_prob_np",
     "is_gaussian_noise",
     "noise_gaussian",
+    "squashed_gaussian_log_prob_np",
     "uniform_log_prob",
     "uniform_plus_noise_log_prob",
 ]
@@ -48,6 +50,61 @@ def clipped_gaussian_log_prob(actions: th.Tensor, mean: th.Tensor, std: th.Tenso
     lower = th.special.log_ndtr((-1.0 - mean) / std_t)  # log P(N <= -1)
     per_dim = th.where(actions >= 1.0, upper, th.where(actions <= -1.0, lower, interior))
     return per_dim.sum(dim=-1)
+
+
+def _log_ndtr_scalar(x: float) -> float:
+    """``log Phi(x)`` for one float64 value (the standard normal CDF), accurate in both tails."""
+    if x > -30.0:
+        return math.log(0.5 * math.erfc(-x / math.sqrt(2.0)))
+    # Mills ratio: Phi(x) = phi(x) / |x| * (1 - 1/x^2 + 3/x^4 - ...) for x -> -inf
+    inv2 = 1.0 / (x * x)
+    return -0.5 * x * x - _HALF_LOG_2PI - math.log(-x) + math.log1p(-inv2 + 3.0 * inv2 * inv2)
+
+
+def clipped_gaussian_log_prob_np(actions: np.ndarray, mean: np.ndarray, std: np.ndarray | float) -> np.ndarray:
+    """
+    :func:`clipped_gaussian_log_prob` in float64 numpy, for the few rows of one env step (a handful of numpy
+    operations cost less than the torch dispatch of the same formula).
+
+    :param actions: ``[N, d]`` stored actions in ``[-1, 1]``
+    :param mean: ``[N, d]``
+    :param std: ``[N, d]`` or a positive scalar
+    :return: ``[N]`` float64
+    """
+    actions = np.asarray(actions, dtype=np.float64)
+    mean = np.asarray(mean, dtype=np.float64)
+    std = np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
+    z = (actions - mean) / std
+    per_dim = -0.5 * z**2 - np.log(std) - _HALF_LOG_2PI
+    for index in zip(*np.nonzero(np.abs(actions) >= 1.0), strict=True):  # atoms at the bounds (rare but possible)
+        if actions[index] >= 1.0:
+            per_dim[index] = _log_ndtr_scalar(float((mean[index] - 1.0) / std[index]))  # log P(N >= 1)
+        else:
+            per_dim[index] = _log_ndtr_scalar(float((-1.0 - mean[index]) / std[index]))  # log P(N <= -1)
+    return per_dim.sum(axis=-1)
+
+
+def squashed_gaussian_log_prob_np(
+    actions: np.ndarray, mean: np.ndarray, log_std: np.ndarray, epsilon: float = 1e-6
+) -> np.ndarray:
+    """
+    ``log`` density of ``tanh(N(mean, exp(log_std)^2))`` at ``actions``, by the formula of SB3's
+    ``SquashedDiagGaussianDistribution.log_prob`` (inverse tanh of the action clipped to float32's
+    ``1 - eps``, the Gaussian log-density, minus ``sum log(1 - a^2 + epsilon)``), in float64 numpy.
+
+    :param actions: ``[N, d]`` in ``[-1, 1]`` (float32, as stored)
+    :param mean: ``[N, d]``
+    :param log_std: ``[N, d]``
+    :return: ``[N]`` float64
+    """
+    actions = np.asarray(actions, dtype=np.float64)
+    eps = float(np.finfo(np.float32).eps)
+    clipped = np.clip(actions, -1.0 + eps, 1.0 - eps)
+    gaussian = 0.5 * (np.log1p(clipped) - np.log1p(-clipped))
+    log_std = np.asarray(log_std, dtype=np.float64)
+    z = (gaussian - np.asarray(mean, dtype=np.float64)) * np.exp(-log_std)
+    log_prob = (-0.5 * z**2 - log_std - _HALF_LOG_2PI).sum(axis=-1)
+    return log_prob - np.log(1.0 - actions**2 + epsilon).sum(axis=-1)
 
 
 def _integrated_ndtr(x: th.Tensor) -> th.Tensor:

@@ -15,6 +15,7 @@ from torch.nn import functional as F
 from sb3_t4.algorithms.base import flat_rows, put_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
 from sb3_t4.buffers import SequenceSamples
+from sb3_t4.densities import squashed_gaussian_log_prob_np
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
 
 __all__ = ["SACMultiStep"]
@@ -73,15 +74,18 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
     ) -> tuple[np.ndarray, np.ndarray]:
         # As SAC.predict: the squashed Gaussian's sample; log beta is its density at the stored (float32) action
+        # (evaluated in numpy: the few values of one env step cost less there than the torch dispatch of the formula)
         self.policy.set_training_mode(False)
         with th.no_grad():
             mean, log_std, kwargs = self.actor.get_action_dist_params(self._observation_tensor())
             dist = self.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
             buffer_action = self._scaled_policy_action(dist.get_actions(deterministic=False), action_noise)
-            if self.use_sde or action_noise is not None:  # unknown density (refused for the operators that read it)
-                return buffer_action, np.full(buffer_action.shape[0], np.nan, dtype=np.float32)
-            log_prob = dist.log_prob(th.as_tensor(buffer_action, dtype=mean.dtype, device=mean.device))
-        return buffer_action, log_prob.cpu().numpy()
+        if self.use_sde or action_noise is not None:  # unknown density (refused for the operators that read it)
+            return buffer_action, np.full(buffer_action.shape[0], np.nan, dtype=np.float32)
+        log_prob = squashed_gaussian_log_prob_np(
+            buffer_action.astype(np.float32), mean.cpu().numpy(), log_std.cpu().numpy(), self.actor.action_dist.epsilon
+        )
+        return buffer_action, log_prob.astype(np.float32)
 
     # ------------------------------------------------------------------ training
 

@@ -15,7 +15,7 @@ from torch.nn import functional as F
 from sb3_t4.algorithms.base import flat_rows, put_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.densities import clipped_gaussian_log_prob
+from sb3_t4.densities import clipped_gaussian_log_prob, clipped_gaussian_log_prob_np
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
 
 __all__ = ["TD3MultiStep"]
@@ -83,9 +83,9 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
             return buffer_action, np.full(n_envs, np.inf, dtype=np.float32)
         if noise is None:
             return buffer_action, np.full(n_envs, np.nan, dtype=np.float32)
-        actions = th.as_tensor(np.asarray(buffer_action, dtype=np.float64))
-        centre = mean.to(th.float64).cpu() + th.as_tensor(noise[0])
-        return buffer_action, clipped_gaussian_log_prob(actions, centre, th.as_tensor(noise[1])).numpy()
+        # (in numpy: the few values of one env step cost less there than the torch dispatch of the formula)
+        centre = mean.cpu().numpy().astype(np.float64) + noise[0]
+        return buffer_action, clipped_gaussian_log_prob_np(buffer_action, centre, noise[1]).astype(np.float32)
 
     # ------------------------------------------------------------------ training
 

@@ -354,6 +354,14 @@ def _ray_run(
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+def _remote_outcome(spec: RunSpec, result: RunResult, folder: Path) -> Outcome:
+    """The :class:`Outcome` of a run that a worker (Ray task, Slurm job) finished and reported."""
+    if result.ok:
+        return Outcome(spec, True, "done", result.wall_time_s)
+    status = f"FAILED (exit {result.returncode} on {result.host}, see {folder / 'train.log'})"
+    return Outcome(spec, False, status, result.wall_time_s)
+
+
 def _error_line(error: BaseException) -> str:
     text = str(error).strip()
     lines = [line.strip() for line in text.splitlines() if line.strip()]
@@ -467,11 +475,7 @@ class RayBackend(Backend):
                 _unpack(archive, folder)
                 if result.ok:
                     write_done(folder, result.record)
-            if result.ok:
-                status = "done"
-            else:
-                status = f"FAILED (exit {result.returncode} on {result.host}, see {folder / 'train.log'})"
-            outcomes.append(Outcome(spec, result.ok, status, result.wall_time_s))
+            outcomes.append(_remote_outcome(spec, result, folder))
         return outcomes
 
     def running(self) -> dict[RunSpec, int]:
@@ -681,11 +685,7 @@ class SlurmBackend(Backend):
                 status = f"FAILED (job {job.job_id}: {_error_line(error)}, see {job.paths.stderr})"
                 outcomes.append(Outcome(spec, False, status, 0.0))
                 continue
-            if result.ok:
-                status = "done"
-            else:
-                status = f"FAILED (exit {result.returncode} on {result.host}, see {folder / 'train.log'})"
-            outcomes.append(Outcome(spec, result.ok, status, result.wall_time_s))
+            outcomes.append(_remote_outcome(spec, result, folder))
         return outcomes
 
     def running(self) -> dict[RunSpec, int]:
