@@ -313,6 +313,63 @@ def op_count(model: BaseAlgorithm, batch_size: int, steps: int) -> float:
     return len(top) / steps
 
 
+#: The target-network passes of the multi-step targets (profile paths), by backbone.
+TARGET_PASSES = {
+    "sac": {
+        "critic": "_multistep_target > critic_target.forward",
+        "actor": "_multistep_target > actor.get_action_dist_params",
+    },
+    "td3": {"critic": "_multistep_target > critic_target.forward", "actor": "_multistep_target > actor_target.forward"},
+}
+
+
+def network_floor(
+    algo: str,
+    batch_size: int,
+    results: list[tuple[str, dict[str, float]]],
+    rows_per_segment: list[tuple[str, dict[str, float]]],
+    keys: dict[str, str],
+) -> list[str]:
+    """
+    A floor under each row's gradient-step ratio from its target-network work alone: the time of each target
+    network's pass is fitted as ``a + b * rows`` over the multi-step rows (least squares), and the floor is SB3's
+    train time plus ``b`` times the rows the row puts through that network beyond SB3's one per segment, over SB3's
+    train time (book-keeping free, network passes as measured).
+    """
+    times = dict(results)
+    rows = dict(rows_per_segment)
+    base_name = next(name for name, _ in results if name.startswith("SB3"))
+    multistep = [name for name, _ in results if not name.startswith("SB3")]
+    slopes = {}
+    for network, path in TARGET_PASSES[algo].items():
+        points = [(rows[n][path] * batch_size, times[n][path]) for n in multistep if path in rows[n] and path in times[n]]
+        if len({x for x, _ in points}) < 2:
+            return []
+        slopes[network] = float(np.polyfit([x for x, _ in points], [y for _, y in points], 1)[0])  # ms per row
+    base = times[base_name]["train (wall)"]
+    lines = [
+        f"Network floor, {algo.upper()} batch {batch_size}: each target pass fitted as a + b x rows over the multi-step "
+        f"rows (b = {1000 * slopes['critic']:.2f} us per row for the twin target critic, "
+        f"{1000 * slopes['actor']:.2f} us for the target {'actor' if algo == 'sac' else 'actor (TD3)'}); floor = "
+        "(SB3's train time + b x the rows beyond SB3's one per segment) / SB3's train time: the gradient-step ratio "
+        "a row would have if everything but its target-network work were free.",
+        "",
+        "| configuration | critic rows / segment | actor rows / segment | floor (grad step) | measured (profile) | goal |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name in multistep:
+        critic = rows[name].get(TARGET_PASSES[algo]["critic"], 0.0)
+        actor = rows[name].get(TARGET_PASSES[algo]["actor"], 0.0)
+        extra = slopes["critic"] * max(critic - 1.0, 0.0) * batch_size + slopes["actor"] * max(actor - 1.0, 0.0) * batch_size
+        goal = GOALS[algo].get(keys[name], {}).get(batch_size)
+        lines.append(
+            f"| {name} | {critic:.2f} | {actor:.2f} | {(base + extra) / base:.2f} | "
+            f"{times[name]['train (wall)'] / base:.2f} | {'' if goal is None else goal} |"
+        )
+    lines.append("")
+    return lines
+
+
 def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
     """Where the time of one gradient step goes: method timers and the top torch ops."""
     lines = ["## Profile: where the time of one gradient step goes", ""]
@@ -389,6 +446,7 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
                     f"| {k} | " + " | ".join(format(c[k], spec) if k in c else "" for _, c in rows_per_segment) + " |"
                 )
             lines.append("")
+            lines += network_floor(algo, batch_size, results, rows_per_segment, {c.name: c.key for c in group})
 
     # torch op-level view of SACMultiStep t4 and SB3 SAC at the smallest batch
     from torch.profiler import ProfilerActivity, profile

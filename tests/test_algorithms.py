@@ -60,6 +60,31 @@ def test_every_operator_trains_and_logs(algo, operator):
     assert all(th.isfinite(p).all() for p in parameters(model))
 
 
+@pytest.mark.parametrize("algo", ALGOS)
+def test_logged_trace_statistics_are_the_means_over_the_train_call(algo):
+    """train/trace_length, trace_coef and disagreement: means over every segment and every valid j >= 1 of one call."""
+    model = silent(_filled(algo, operator="t4"))
+    seen = []
+    target = model._multistep_target
+
+    def recording(data, *args):
+        result = target(data, *args)
+        seen.append((result, data.mask))
+        return result
+
+    model._multistep_target = recording
+    model.train(gradient_steps=3, batch_size=64)
+    later = th.cat([later_valid(mask) for _, mask in seen])
+    traces = th.cat([result.traces for result, _ in seen])
+    p = th.cat([result.disagreement for result, _ in seen])
+    lengths = th.cat([result.lengths for result, _ in seen]).double()
+    values = model.logger.name_to_value
+    assert len(seen) == 3 and (later.sum(dim=1) < model.cap_length - 1).any()  # segments cut short are in the batches
+    assert values["train/trace_length"] == pytest.approx(lengths.mean().item(), rel=1e-6)
+    assert values["train/trace_coef"] == pytest.approx(traces[later].double().mean().item(), rel=1e-6)
+    assert values["train/disagreement"] == pytest.approx(p[later].double().mean().item(), rel=1e-6)
+
+
 def test_t4_coupling_disagreement_and_logging():
     model = tiny(SACMultiStep, operator="t4", disagreement="coupling")
     assert isinstance(model.trace_operator, T4) and model.trace_operator.disagreement == "coupling"
