@@ -229,7 +229,7 @@ class SequenceReplayBuffer(ReplayBuffer):
     ) -> SequenceSamples:
         offsets = np.arange(horizon)  # [K]
         indices = (batch_inds[:, None] + offsets[None, :]) % self.buffer_size  # [B, K]
-        envs = env_indices[:, None]  # [B, 1], broadcast against indices
+        flat = indices * self.n_envs + env_indices[:, None]  # [B, K]: row of (slot, env) in the flattened storage
 
         # Transitions available from each start before the write head (the head itself excluded)
         if self.full:
@@ -239,37 +239,48 @@ class SequenceReplayBuffer(ReplayBuffer):
         before_head = offsets[None, :] < available[:, None]  # [B, K]
 
         # Transition j belongs to the segment if no episode ended at transitions 0 .. j-1
-        done_values = self.dones[indices, envs]  # [B, K], termination or truncation
-        dones = done_values > 0
-        ended_before = np.zeros_like(dones)
-        ended_before[:, 1:] = np.cumsum(dones[:, :-1], axis=1) > 0
-        mask = before_head & ~ended_before  # [B, K], a prefix with mask[:, 0] = True
+        done_values = _take(self.dones, flat)  # [B, K], termination or truncation
+        if horizon == 1:
+            mask = before_head  # a segment's first transition always belongs to it
+        else:
+            ended_before = np.zeros(flat.shape, dtype=bool)
+            ended_before[:, 1:] = np.cumsum(done_values[:, :-1] > 0, axis=1) > 0
+            mask = before_head & ~ended_before  # [B, K], a prefix with mask[:, 0] = True
 
-        observations, next_observations = self._segment_observations(indices, envs, env)
-        terminations = done_values * (1.0 - self.timeouts[indices, envs])  # [B, K]
+        if self.optimize_memory_usage:
+            next_flat = ((indices + 1) % self.buffer_size) * self.n_envs + env_indices[:, None]
+        else:
+            next_flat = flat
+        observations, next_observations = self._segment_observations(flat, next_flat, env)
+        terminations = done_values * (1.0 - _take(self.timeouts, flat))  # [B, K]
 
         return SequenceSamples(
             observations=observations,
-            actions=self.to_torch(self.actions[indices, envs], copy=False),
+            actions=self.to_torch(_take(self.actions, flat), copy=False),
             next_observations=next_observations,
-            rewards=self.to_torch(self._normalize_reward(self.rewards[indices, envs], env), copy=False),
+            rewards=self.to_torch(self._normalize_reward(_take(self.rewards, flat), env), copy=False),
             terminations=self.to_torch(terminations.astype(np.float32), copy=False),
             mask=self.to_torch(mask.astype(np.float32), copy=False),
-            log_probs=self.to_torch(self.log_probs[indices, envs], copy=False),
+            log_probs=self.to_torch(_take(self.log_probs, flat), copy=False),
         )
 
     def _segment_observations(
-        self, indices: np.ndarray, envs: np.ndarray, env: VecNormalize | None
+        self, flat: np.ndarray, next_flat: np.ndarray, env: VecNormalize | None
     ) -> tuple[Observations, Observations]:
-        """``s_i`` and ``s_{i+1}`` ``[B, K, *obs_shape]`` of the ``[B, K]`` slots ``indices`` of the envs ``envs``."""
-        if self.optimize_memory_usage:
-            next_obs = self.observations[(indices + 1) % self.buffer_size, envs]
-        else:
-            next_obs = self.next_observations[indices, envs]
+        """
+        ``s_i`` and ``s_{i+1}`` ``[B, K, *obs_shape]`` at the flat storage rows ``flat`` (``slot * n_envs + env``);
+        ``next_flat`` is where ``s_{i+1}`` lives (the next slot's observation with ``optimize_memory_usage``).
+        """
+        next_obs = self.observations if self.optimize_memory_usage else self.next_observations
         return (
-            self.to_torch(self._normalize_obs(self.observations[indices, envs], env), copy=False),  # type: ignore[arg-type]
-            self.to_torch(self._normalize_obs(next_obs, env), copy=False),  # type: ignore[arg-type]
+            self.to_torch(self._normalize_obs(_take(self.observations, flat), env), copy=False),  # type: ignore[arg-type]
+            self.to_torch(self._normalize_obs(_take(next_obs, next_flat), env), copy=False),  # type: ignore[arg-type]
         )
+
+
+def _take(storage: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """``storage[slot, env]`` for a ``[buffer_size, n_envs, *extra]`` array at flat rows ``slot * n_envs + env``."""
+    return np.take(storage.reshape(-1, *storage.shape[2:]), flat, axis=0)
 
 
 class SequenceDictReplayBuffer(SequenceReplayBuffer, DictReplayBuffer):
@@ -329,10 +340,12 @@ class SequenceDictReplayBuffer(SequenceReplayBuffer, DictReplayBuffer):
         )
 
     def _segment_observations(
-        self, indices: np.ndarray, envs: np.ndarray, env: VecNormalize | None
+        self, flat: np.ndarray, next_flat: np.ndarray, env: VecNormalize | None
     ) -> tuple[Observations, Observations]:
-        observations = self._normalize_obs({key: obs[indices, envs] for key, obs in self.observations.items()}, env)
-        next_observations = self._normalize_obs({key: obs[indices, envs] for key, obs in self.next_observations.items()}, env)
+        observations = self._normalize_obs({key: _take(obs, flat) for key, obs in self.observations.items()}, env)
+        next_observations = self._normalize_obs(
+            {key: _take(obs, next_flat) for key, obs in self.next_observations.items()}, env
+        )
         return (
             DictObs({key: self.to_torch(obs, copy=False) for key, obs in observations.items()}),  # type: ignore[union-attr]
             DictObs({key: self.to_torch(obs, copy=False) for key, obs in next_observations.items()}),  # type: ignore[union-attr]
