@@ -43,12 +43,16 @@ def clipped_gaussian_log_prob(actions: th.Tensor, mean: th.Tensor, std: th.Tenso
     :param std: ``[N, d]`` or a positive scalar
     :return: ``[N]``
     """
-    std_t = th.as_tensor(std, dtype=mean.dtype, device=mean.device).expand_as(mean)
-    z = (actions - mean) / std_t
-    interior = -0.5 * z**2 - th.log(std_t) - _HALF_LOG_2PI
-    upper = th.special.log_ndtr((mean - 1.0) / std_t)  # log P(N >= 1)
-    lower = th.special.log_ndtr((-1.0 - mean) / std_t)  # log P(N <= -1)
-    per_dim = th.where(actions >= 1.0, upper, th.where(actions <= -1.0, lower, interior))
+    if isinstance(std, (int, float)):  # a scalar (TD3's target policy noise): its log is a constant
+        std_t, log_std = std, math.log(std)
+    else:
+        std_t = th.as_tensor(std, dtype=mean.dtype, device=mean.device).expand_as(mean)
+        log_std = th.log(std_t)
+    interior = -0.5 * ((actions - mean) / std_t) ** 2 - log_std - _HALF_LOG_2PI
+    # atoms: log P(N >= 1) = log Phi((m - 1) / s) at +1, log P(N <= -1) = log Phi((-1 - m) / s) at -1
+    upper = actions >= 1.0
+    atom = th.special.log_ndtr(th.where(upper, mean - 1.0, -1.0 - mean) / std_t)
+    per_dim = th.where(upper | (actions <= -1.0), atom, interior)
     return per_dim.sum(dim=-1)
 
 
