@@ -490,8 +490,8 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
         f"- CPU: {cpu_model()}, {os.cpu_count()} CPU(s); "
         f"`torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
-        "device cpu; the machine was shared with other jobs during the run, so absolute speeds are noisy: "
-        "read the ratios, each computed within one round",
+        "device cpu; a virtual machine on a shared host, whose speed drifts within a run (the quartiles below show "
+        "how much), so absolute speeds are noisy: read the ratios, each computed within one round",
         f"- env {args.env}; one gradient step per env step (`train_freq=1`, `gradient_steps=1`); "
         "`net_arch=[256, 256]` for actor and critics of every row (SB3's default MLP for SAC; SB3's TD3 default is "
         "[400, 300], replaced by [256, 256] so that both backbones match the paper's networks); "
