@@ -201,8 +201,6 @@ def trace_return(
     # X_i = V_i + c_{i+1} (G_{i+1} - Q_{i+1}) = (V_i - c_{i+1} Q_{i+1}) + c_{i+1} G_{i+1} where c_{i+1} > 0, else V_i
     successor = th.cat([traces[:, 1:], th.zeros_like(traces[:, :1])], dim=1)  # c_{i+1} beside row i
     corrected = successor > 0
-    if q_taken is None:
-        raise ValueError("trace_return reads q_taken")
     q_next = th.cat([q_taken[:, 1:], th.zeros_like(q_taken[:, :1])], dim=1)
     offset = th.where(corrected, next_values - successor * q_next, next_values)
     slope = th.where(corrected, successor, 0.0)
