@@ -225,7 +225,10 @@ def test_inference_load_is_one_shot_and_registered_once(trained):
 
 # ---------------------------------------------------------------------------------- ParallelTrainCallback
 
-PARALLEL = "callback:[{'rl_zoo3.callbacks.ParallelTrainCallback': {'gradient_steps': 20}}]"
+# The collecting thread sleeps 10 ms per step: torch releases the GIL around every op, so without the sleep a
+# training thread waits for the collecting one at each op, and on a busy machine a 20-step update can outlast the
+# whole 500 steps after learning_starts, leaving no logged update to check.
+PARALLEL = "callback:[{'rl_zoo3.callbacks.ParallelTrainCallback': {'gradient_steps': 20, 'sleep_time': 0.01}}]"
 
 
 @pytest.mark.parametrize(("algo", "cls"), [("sac_t4", SACMultiStep), ("td3_t4", TD3MultiStep)])
