@@ -12,10 +12,11 @@ What is measured, for every configuration (backbone x operator x batch size):
   multi-step algorithms log, averaged over every update of the timed chunks.
 
 The configurations of one backbone and one batch size are interleaved in rounds: each round
-runs SB3's backbone first, the variants in a freshly shuffled order, and the backbone again
-last, so that machine noise hits them alike. Each ratio is computed inside one round (time per
-step of the variant / the mean of the two bracketing backbone runs, all at the same batch size,
-seconds apart); the median (and quartiles) over rounds is reported.
+runs SB3's backbone first (with the fused Adam, then with its default Adam), the variants in a
+freshly shuffled order, and the two backbone runs again last, so that machine noise hits them
+alike. Each ratio is computed inside one round (time per step of the variant / the mean of the
+two bracketing runs of its reference, all at the same batch size, seconds apart); the median (and
+quartiles) over rounds is reported.
 
 Usage (the command that produced ``speed.md``)::
 
@@ -504,16 +505,17 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         f"`train({args.train_steps}, batch_size)` called directly (gradient steps only), then `learn({args.steps})` "
         "again with `gradient_steps=0` (collection only: SB3's `learn()` then never calls `train()`); "
         f"{args.repeats} rounds per "
-        "backbone and batch size; a round runs SB3's backbone first, the other configurations in a freshly shuffled "
-        "order, and the backbone again last; each ratio is the row's time per step over the mean of the two bracketing "
-        "backbone runs of the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
+        "backbone and batch size; a round runs SB3's backbone first (fused Adam, then default Adam), the other "
+        "configurations in a freshly shuffled order, and the two backbone runs again last; each ratio is the row's time "
+        "per step over the mean of the two bracketing runs of its reference in the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
         "(quartiles of the within-round ratios in brackets)",
         "- optimizers: every SB3 row named *fused Adam* gets `optimizer_kwargs=dict(fused=True)` through "
         "`policy_kwargs`; the multi-step rows use their default, which is the same fused Adam (torch's fused "
         "implementation of the same update); *SB3 (default Adam)* is SB3 as a user gets it (torch's default Adam)",
         "- ratio (same optimizer) = time per step of the row / time per step of SB3 SAC (or TD3) with the fused Adam at "
         "the same batch size (a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s); ratio (default vs "
-        "default) = time per env step of the row / SB3's class with its own defaults in the same round",
+        "default) = time per env step of the row / that of SB3's class with its own defaults (the mean of its two "
+        "bracketing runs) in the same round",
         "- goals: one_step <= 1.03 and nstep <= 1.05 (SAC and TD3, both sizes); SAC pql <= 1.3, retrace and t4 <= 1.45 "
         "at batch 100 and <= 1.7 at 256; TD3 retrace and t4 <= 1.6 at batch 100 and <= 1.9 at 256 (t4 coupling held "
         "to t4's goal; no goal for TD3 pql); default against default at batch 100: SACMultiStep t4 <= 1.15, "
@@ -660,21 +662,24 @@ def main(argv: list[str] | None = None) -> None:
         for algo, batch_size in groups:
             group = [c for c in configs if c.algo == algo and c.batch_size == batch_size]
             base = next(c for c in group if c.key == "base")
-            others = [c for c in group if c is not base]
+            default = next(c for c in group if c.key == "base_default")
+            others = [c for c in group if c not in (base, default)]
             rng.shuffle(others)
-            # the backbone brackets the round: run first and last, the others in a fresh random order
-            for config in [base, *others, base]:
+            # the backbone brackets the round, with the fused Adam (the reference of the same-optimizer ratios) and
+            # with its default Adam (the reference of default against default): each runs first and last, the
+            # others in a fresh random order between them
+            for config in [base, default, *others, default, base]:
                 timed_round(config, args)
             learn_ref, train_ref = float(np.mean(base.learn_s_per_step[-2:])), float(np.mean(base.train_s_per_step[-2:]))
             collect_ref = float(np.mean(base.collect_s_per_step[-2:]))
-            default = next(c for c in group if c.key == "base_default")
-            for config in others:
+            default_ref = float(np.mean(default.learn_s_per_step[-2:]))
+            for config in [default, *others]:
                 config.learn_ref.append(learn_ref)
                 config.train_ref.append(train_ref)
                 config.collect_ref.append(collect_ref)
             for config in group:
-                config.default_ref.append(default.learn_s_per_step[-1])
-            ordered = sorted(others, key=lambda c: c.key)
+                config.default_ref.append(default_ref)
+            ordered = sorted([default, *others], key=lambda c: c.key)
             summary = ", ".join(f"{c.key} {c.learn_s_per_step[-1] / learn_ref:.2f}" for c in ordered)
             print(f"round {round_} {algo} B={batch_size} ({time.perf_counter() - started:.0f} s): {summary}", flush=True)
     profile_md = ""

@@ -77,14 +77,17 @@ def clipped_gaussian_log_prob_np(actions: np.ndarray, mean: np.ndarray, std: np.
     """
     actions = np.asarray(actions, dtype=np.float64)
     mean = np.asarray(mean, dtype=np.float64)
-    std = np.broadcast_to(np.asarray(std, dtype=np.float64), mean.shape)
+    std = np.asarray(std, dtype=np.float64)
     z = (actions - mean) / std
-    per_dim = -0.5 * z**2 - np.log(std) - _HALF_LOG_2PI
-    for index in zip(*np.nonzero(np.abs(actions) >= 1.0), strict=True):  # atoms at the bounds (rare but possible)
-        if actions[index] >= 1.0:
-            per_dim[index] = _log_ndtr_scalar(float((mean[index] - 1.0) / std[index]))  # log P(N >= 1)
-        else:
-            per_dim[index] = _log_ndtr_scalar(float((-1.0 - mean[index]) / std[index]))  # log P(N <= -1)
+    per_dim = -0.5 * z * z - np.log(std) - _HALF_LOG_2PI  # [N, d] (broadcast against a scalar std)
+    at_bounds = np.abs(actions) >= 1.0
+    if at_bounds.any():  # atoms at the bounds (rare but possible)
+        std = np.broadcast_to(std, mean.shape)
+        for index in zip(*np.nonzero(at_bounds), strict=True):
+            if actions[index] >= 1.0:
+                per_dim[index] = _log_ndtr_scalar(float((mean[index] - 1.0) / std[index]))  # log P(N >= 1)
+            else:
+                per_dim[index] = _log_ndtr_scalar(float((-1.0 - mean[index]) / std[index]))  # log P(N <= -1)
     return per_dim.sum(axis=-1)
 
 
@@ -167,9 +170,11 @@ def noise_gaussian(action_noise: ActionNoise, n_envs: int, action_dim: int) -> t
         std = action_noise._sigma * np.sqrt(action_noise._dt)
     else:
         return None
-    mean = np.broadcast_to(np.asarray(mean, dtype=np.float64), (n_envs, action_dim))
-    std = np.broadcast_to(np.asarray(std, dtype=np.float64), (n_envs, action_dim))
-    return mean.copy(), std.copy()
+    shape = (n_envs, action_dim)
+    out_mean, out_std = np.empty(shape), np.empty(shape)  # float64, filled by broadcasting (one copy each)
+    out_mean[...] = mean
+    out_std[...] = std
+    return out_mean, out_std
 
 
 def is_gaussian_noise(action_noise: ActionNoise | None) -> bool:

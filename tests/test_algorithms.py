@@ -321,6 +321,32 @@ def test_td3_log_probs_gaussian_noise_with_atoms():
         assert lp == pytest.approx(expected, rel=1e-4, abs=1e-4)
 
 
+@pytest.mark.parametrize("algo", ALGOS)
+def test_action_selection_puts_the_policy_in_evaluation_mode_once(algo, monkeypatch):
+    """
+    The actor pass that records log beta acts in evaluation mode, and does not walk the modules again when SB3's
+    collect_rollouts has just set it.
+    """
+    kwargs = {"action_noise": NormalActionNoise(np.zeros(1), np.full(1, 0.2))} if algo is TD3MultiStep else {}
+    model = tiny(algo, operator="retrace", learning_starts=0, gradient_steps=0, **kwargs)
+    model.learn(5)
+    calls = []
+    original = model.policy.set_training_mode
+
+    def counted(mode):
+        calls.append(mode)
+        original(mode)
+
+    monkeypatch.setattr(model.policy, "set_training_mode", counted)
+    model.policy.actor.train(True)  # left in training mode, e.g. by a user's own update
+    model._sample_action(0, model.action_noise)
+    assert calls == [False] and not model.actor.training and not model.policy.training
+    model._sample_action(0, model.action_noise)
+    assert calls == [False]  # already in evaluation mode: not set again
+    model.learn(20, reset_num_timesteps=False)
+    assert calls.count(False) == 1 + 20  # SB3's collect_rollouts sets it once per env step (train_freq=1), no more
+
+
 def test_td3_without_noise_is_deterministic_behaviour():
     warm = tiny(TD3MultiStep, learning_starts=1_000, action_noise=None)
     warm.learn(20)

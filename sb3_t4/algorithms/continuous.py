@@ -55,6 +55,15 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         log_prob = uniform_plus_noise_log_prob(actions, th.as_tensor(noise[0]), th.as_tensor(noise[1])).numpy()
         return action, buffer_action, log_prob
 
+    def _evaluation_mode(self) -> None:
+        """
+        ``policy.set_training_mode(False)``, skipped when the policy and its actor are in evaluation mode already:
+        SB3's ``collect_rollouts`` has just set it before every action, and another call walks every module again
+        (about 0.1 ms per env step on CPU).
+        """
+        if self.policy.training or self.actor.training:  # type: ignore[attr-defined]
+            self.policy.set_training_mode(False)
+
     def _scaled_policy_action(self, actions: th.Tensor, action_noise: ActionNoise | None) -> np.ndarray:
         """
         The buffer action (scaled to ``[-1, 1]``) that SB3's ``_sample_action`` makes of the actor's ``actions``: the

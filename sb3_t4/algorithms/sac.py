@@ -75,7 +75,7 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
     ) -> tuple[np.ndarray, np.ndarray]:
         # As SAC.predict: the squashed Gaussian's sample; log beta is its density at the stored (float32) action
         # (evaluated in numpy: the few values of one env step cost less there than the torch dispatch of the formula)
-        self.policy.set_training_mode(False)
+        self._evaluation_mode()
         with th.no_grad():
             mean, log_std, kwargs = self.actor.get_action_dist_params(self._observation_tensor())
             dist = self.actor.action_dist.proba_distribution(mean, log_std, **kwargs)

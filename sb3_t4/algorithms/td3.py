@@ -74,7 +74,7 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
     ) -> tuple[np.ndarray, np.ndarray]:
         # As TD3.predict plus SB3's noise: the actor's output, then clip(mu + noise, -1, 1)
-        self.policy.set_training_mode(False)
+        self._evaluation_mode()
         with th.no_grad():
             mean = self.actor(self._observation_tensor())
         buffer_action = self._scaled_policy_action(mean, action_noise)
