@@ -320,6 +320,39 @@ def test_cap_ablation_reads_every_k_at_the_shortest_budget(tmp_path):
     assert result["scores"][("sac_n5", "Hopper-v5", 0)]["final"] == pytest.approx(0.5)
 
 
+def test_score_comparisons_leave_out_the_variants_run_at_a_shorter_budget(tmp_path):
+    """A cap ablation at a shorter budget beside its main runs: its finals are not compared with the main finals."""
+    root = tmp_path / "logs"
+    t4 = {"operator": "t4", "cap_length": 5, "disagreement": "paper"}
+    for seed in range(2):
+        fake_run(root, "sac_t4", "sac_t4", "Hopper-v5", seed, returns_of(0.4 * RAMP, HOPPER), config=t4, preset="hopper")
+        fake_run(
+            root, "sac_n5", "sac", "Hopper-v5", seed, returns_of(0.5 * RAMP, HOPPER), config={"n_steps": 5}, preset="hopper"
+        )
+        short = fake_run(
+            root, "sac_n3", "sac", "Hopper-v5", seed, returns_of(0.3 * RAMP, HOPPER), config={"n_steps": 3}, preset="abl"
+        )
+        npz = next(short.glob("zoo/*/*/evaluations.npz"))
+        data = dict(np.load(npz))
+        np.savez(npz, timesteps=STEPS[:3], results=data["results"][:3], ep_lengths=data["ep_lengths"][:3])
+        record = json.loads((short / DONE).read_text())
+        (short / DONE).write_text(json.dumps(dict(record, steps=3000)))
+    out = tmp_path / "out"
+    result = analysis.analyze(root, out, reps=100, command="budgets")
+    # the aggregates and the probability of improvement compare the 4000-step variants only
+    assert set(result["aggregates"]["final"]) == {"sac_t4", "sac_n5"}
+    assert result["aggregates"]["final"]["sac_n5"]["IQM"][0] == pytest.approx(0.5)
+    assert set(result["poi"]) == {f"{score}: sac_t4 > sac_n5" for score in ("final", "auc", "early_50")}
+    assert result["poi"]["final: sac_t4 > sac_n5"][0] == 0.0  # 0.4 against 0.5 on every seed
+    curves = pd.read_csv(out / "learning_curves.csv", comment="#")
+    assert set(curves.variant) == {"sac_t4", "sac_n5"}
+    # the shorter variant stays in the ablation (every K at 3000 steps), the run list and the wall times
+    assert {r["cap_length"]: r["final"] for r in result["ablation"]} == pytest.approx({3: 0.225, 5: 0.375})
+    assert set(pd.read_csv(out / "wall_times.csv", comment="#").variant) == {"sac_t4", "sac_n5", "sac_n3"}
+    report = (out / "report.md").read_text()
+    assert "`sac_n3` ran at a shorter budget" in report and "| Hopper-v5 | 3000 |" in report
+
+
 def test_analysis_accepts_a_subset(tmp_path):
     """Unequal seeds per env: a variant's aggregate uses the seeds it finished on every env."""
     for seed in range(3):

@@ -145,7 +145,7 @@ def trace_figure(ctx: Context) -> None:
     for col, env in enumerate(ctx.envs):
         for row, tag in enumerate(TRACE_TAGS):
             ax = axes[row][col]
-            for variant in ctx.variants:
+            for variant in ctx.all_variants:
                 sub = [r for r in ctx.trace_rows if r["env"] == env and r["variant"] == variant and r["tag"] == tag]
                 if not sub:
                     continue

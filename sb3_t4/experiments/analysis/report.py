@@ -108,7 +108,10 @@ class Context:
     writer: Writer
     reps: int
     report: list[str]
+    #: the variants the score sections compare: those run at the full budget of every env they ran on
     variants: list[str] = dataclasses.field(default_factory=list)
+    #: every variant found (the run list, the truncation lengths, the cap ablation and the wall times show them all)
+    all_variants: list[str] = dataclasses.field(default_factory=list)
     labels: dict[str, str] = dataclasses.field(default_factory=dict)
     envs: list[str] = dataclasses.field(default_factory=list)
     colours: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -150,8 +153,19 @@ def runs_section(ctx: Context) -> None:
         "evaluation episodes of RL Zoo's `EvalCallback` (`evaluations.npz`).",
         "",
     ]
+    shorter = [v for v in ctx.all_variants if v not in ctx.variants]
+    if shorter:
+        budgets = ", ".join(f"{env} {steps}" for env, steps in full_budgets(runs).items())
+        ctx.report += [
+            f"The score comparisons (final returns, aggregates, IQM curve, probability of improvement, learning "
+            f"curves) use the variants run at the full budget of their env ({budgets} steps); "
+            f"{', '.join(f'`{v}`' for v in shorter)} ran at a shorter budget and appear only in the cap-length "
+            "ablation (which reads every K at the shortest budget among its runs), the truncation lengths and the "
+            "wall times.",
+            "",
+        ]
     count_rows = []
-    for variant in ctx.variants:
+    for variant in ctx.all_variants:
         row: list[Any] = [f"`{variant}`", ctx.labels[variant]]
         for env in ctx.envs:
             seeds = sorted(run.seed for run in ctx.group(variant=variant, env=env))
@@ -162,18 +176,20 @@ def runs_section(ctx: Context) -> None:
     ctx.report.append(markdown_table(["variant", "label", *[f"{env} seeds" for env in ctx.envs], "critic target"], count_rows))
     budgets = []
     for env in ctx.envs:
-        run = ctx.group(env=env)[0]
-        wall = [r.record["wall_time_s"] for r in ctx.group(env=env) if "wall_time_s" in r.record]
-        budgets.append(
-            [
-                env,
-                run.record["steps"],
-                run.record["eval_freq"],
-                run.record["eval_episodes"],
-                f"{np.mean(wall):.0f}" if wall else "-",
-                f"`{run.record.get('command', '')}`",
-            ]
-        )
+        for steps in sorted({int(r.record["steps"]) for r in ctx.group(env=env)}, reverse=True):  # a row per budget
+            of_budget = [r for r in ctx.group(env=env) if int(r.record["steps"]) == steps]
+            run = of_budget[0]
+            wall = [r.record["wall_time_s"] for r in of_budget if "wall_time_s" in r.record]
+            budgets.append(
+                [
+                    env,
+                    steps,
+                    run.record["eval_freq"],
+                    run.record["eval_episodes"],
+                    f"{np.mean(wall):.0f}" if wall else "-",
+                    f"`{run.record.get('command', '')}`",
+                ]
+            )
     ctx.report += [
         "",
         markdown_table(["env", "steps", "eval every", "eval episodes", "mean wall s/run", "example command"], budgets),
@@ -367,7 +383,7 @@ def iqm_curve_section(ctx: Context) -> None:
         return
     from rliable import metrics
 
-    fractions = _common_fractions(ctx.runs, ctx.norm_envs)
+    fractions = _common_fractions([run for run in ctx.runs if run.variant in ctx.seeds_used], ctx.norm_envs)
     rows = []
     for variant, seeds in ctx.seeds_used.items():
         per_seed = []
@@ -396,7 +412,8 @@ def iqm_curve_section(ctx: Context) -> None:
                 }
             )
     ctx.writer.csv("iqm_curve.csv", rows)
-    budgets = ", ".join(f"{env}: {ctx.group(env=env)[0].record['steps']}" for env in ctx.norm_envs)
+    full = full_budgets(ctx.runs)
+    budgets = ", ".join(f"{env}: {full[env]}" for env in ctx.norm_envs)
     figures.iqm_curve_figure(ctx, rows, budgets)
 
 
@@ -448,7 +465,7 @@ def _binned(runs: list[Run], tag: str, width: int) -> tuple[np.ndarray, np.ndarr
 
 def trace_section(ctx: Context) -> None:
     """The logged trace statistics per evaluation interval, mean and band over seeds (``trace_length.csv``)."""
-    multistep = [v for v in ctx.variants if any(TRACE_TAGS[0] in r.scalars for r in ctx.group(variant=v))]
+    multistep = [v for v in ctx.all_variants if any(TRACE_TAGS[0] in r.scalars for r in ctx.group(variant=v))]
     for env in ctx.envs:
         for variant in multistep:
             group = [r for r in ctx.group(env=env, variant=variant) if TRACE_TAGS[0] in r.scalars]
@@ -478,6 +495,25 @@ def _ablation_groups(ctx: Context) -> dict[tuple[str, str, str], dict[int, list[
             continue
         groups.setdefault((run.env, run.backbone, run.operator), {}).setdefault(run.cap_length, []).append(run)
     return {key: dict(sorted(caps.items())) for key, caps in groups.items() if len(caps) >= 2}
+
+
+def full_budgets(runs: list[Run]) -> dict[str, int]:
+    """``env -> the largest budget (env steps) among the runs on it``."""
+    budgets: dict[str, int] = {}
+    for run in runs:
+        budgets[run.env] = max(budgets.get(run.env, 0), int(run.record["steps"]))
+    return budgets
+
+
+def full_budget_variants(runs: list[Run]) -> list[str]:
+    """
+    The variants (in report order) every run of which has the full budget of its env (:func:`full_budgets`): the ones
+    whose final scores, areas under the curve and early scores can be compared. A cap ablation run at a shorter
+    budget beside its main runs is left to :func:`cap_ablation_section`.
+    """
+    budgets = full_budgets(runs)
+    short = {run.variant for run in runs if int(run.record["steps"]) < budgets[run.env]}
+    return [variant for variant in ordered_variants(runs) if variant not in short]
 
 
 def truncated(run: Run, steps: int) -> Run:
@@ -529,7 +565,7 @@ def cap_ablation_section(ctx: Context) -> None:
 def wall_time_section(ctx: Context) -> None:
     """Every run's wall time (``done.json``) and its env steps per second (``wall_times.csv``)."""
     rows = []
-    for variant in ctx.variants:
+    for variant in ctx.all_variants:
         for run in sorted(ctx.group(variant=variant), key=lambda r: (r.env, r.seed)):
             wall = run.record.get("wall_time_s")
             rows.append(
@@ -546,7 +582,7 @@ def wall_time_section(ctx: Context) -> None:
     ctx.writer.csv("wall_times.csv", rows)
     ctx.result["wall_times"] = rows
     lines = []
-    for variant in ctx.variants:
+    for variant in ctx.all_variants:
         for env in ctx.envs:
             walls = [r["wall_time_s"] for r in rows if r["variant"] == variant and r["env"] == env and r["wall_time_s"]]
             if walls:
@@ -583,7 +619,7 @@ def aggregates_text(ctx: Context) -> None:
         return
     early = {}
     for env in ctx.norm_envs:
-        sample = next(row for row in ctx.score_rows if row["env"] == env)
+        sample = next(row for row in ctx.score_rows if row["env"] == env and row["variant"] in ctx.variants)
         early[env] = (sample["early_25_step"], sample["early_50_step"])
     ctx.report += [
         "",
@@ -649,7 +685,7 @@ def trace_text(ctx: Context) -> None:
         return
     rows = []
     for env in ctx.envs:
-        for variant in ctx.variants:
+        for variant in ctx.all_variants:
             of = {
                 tag: [r for r in ctx.trace_rows if r["env"] == env and r["variant"] == variant and r["tag"] == tag]
                 for tag in TRACE_TAGS
@@ -715,10 +751,11 @@ def analyze(
         ctx.report += ["", f"No finished runs under `{log_dir}`."]
         (out / "report.md").write_text("\n".join(ctx.report) + "\n")
         return ctx.result
-    ctx.variants = ordered_variants(runs)
+    ctx.all_variants = ordered_variants(runs)
+    ctx.variants = full_budget_variants(runs)
     ctx.labels = {run.variant: run.label for run in runs}
     ctx.envs = list(dict.fromkeys(run.env for run in runs))
-    ctx.colours = figures.colours(ctx.variants)
+    ctx.colours = figures.colours(ctx.all_variants)
 
     runs_section(ctx)
     references_section(ctx, random_scores, random_episodes)
