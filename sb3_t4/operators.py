@@ -49,6 +49,7 @@ __all__ = [
     "later_valid",
     "make_operator",
     "nstep_return",
+    "nstep_return_from_last",
     "one_step_return",
     "operator_class",
     "operator_options",
@@ -159,6 +160,31 @@ def nstep_return(
     :return: ``[B]``
     """
     return _backward(rewards, terminations, valid_lengths(mask), gamma, next_values, None, 1.0)
+
+
+def nstep_return_from_last(
+    rewards: th.Tensor, terminations: th.Tensor, lengths: th.Tensor, last_values: th.Tensor, gamma: float
+) -> th.Tensor:
+    """
+    :func:`nstep_return` given only the bootstrap value of each segment, in closed form:
+    ``sum_{i<L} gamma^i a_i r_i + gamma^L a_L V_{L-1}`` with ``a_i = prod_{j<i} (1 - term_j)``.
+
+    For callers that evaluate ``V`` at the last valid step only (the n-step target of the algorithms): no ``[B, K]``
+    ``next_values`` is built. Entries at ``i >= L`` are selected away, never multiplied.
+
+    :param lengths: ``[B]`` the valid lengths ``L`` (``valid_lengths(mask)``, at least 1)
+    :param last_values: ``[B]`` ``V_{L-1}``, the value at ``s_L``
+    :return: ``[B]``
+    """
+    horizon = rewards.shape[1]
+    index = th.arange(horizon, device=rewards.device)
+    alive = th.cumprod(1.0 - terminations, dim=1)  # prod_{j<=i} (1 - term_j)
+    before = th.cat([th.ones_like(alive[:, :1]), alive[:, :-1]], dim=1)  # a_i = prod_{j<i} (1 - term_j)
+    discount = th.pow(gamma, index.to(rewards.dtype))  # gamma^i
+    inside = index[None, :] < lengths[:, None]
+    discounted = th.where(inside, (discount * before) * rewards, 0.0).sum(dim=1)
+    alive_last = alive.gather(1, (lengths - 1)[:, None]).squeeze(1)  # a_L
+    return discounted + th.pow(gamma, lengths.to(rewards.dtype)) * alive_last * last_values
 
 
 def peng_return(

@@ -18,7 +18,7 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, Ornst
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_t4 import OPERATORS, SACMultiStep, SequenceReplayBuffer, TD3MultiStep, make_operator
-from sb3_t4.operators import T4, later_valid
+from sb3_t4.operators import T4, NStep, later_valid
 
 ALGOS = (SACMultiStep, TD3MultiStep)
 TINY = dict(net_arch=[32, 32])
@@ -345,6 +345,41 @@ def test_action_selection_puts_the_policy_in_evaluation_mode_once(algo, monkeypa
     assert calls == [False]  # already in evaluation mode: not set again
     model.learn(20, reset_num_timesteps=False)
     assert calls.count(False) == 1 + 20  # SB3's collect_rollouts sets it once per env step (train_freq=1), no more
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_closed_form_nstep_target_equals_the_general_path(algo, monkeypatch):
+    """
+    The n-step target of the algorithms (V at s_L only, the return in closed form) gives the targets, lengths and
+    traces of the general path (every row's V through put_rows and the operator's complete), with the same draws.
+    """
+    model = tiny(algo, operator="nstep", learning_starts=0, gradient_steps=0, cap_length=4, gamma=0.9)
+    model.learn(400)  # Pendulum's 200-step episodes: segments cut by episode ends, so L varies
+    data = model.replay_buffer.sample(256, length=4)
+    assert set((data.mask.sum(dim=1)).tolist()) > {4.0}  # some segments shorter than the cap
+    data.terminations[:7, 0] = 1.0  # a termination inside a segment stops its return there
+    data.terminations[:7, 1:] = 0.0
+    ent_coef = th.tensor([0.2]) if algo is SACMultiStep else None
+    assert model._closed_form_nstep()
+    th.manual_seed(3)
+    fast = model._multistep_target(data, ent_coef)
+    monkeypatch.setattr(model, "_closed_form_nstep", lambda: False)
+    th.manual_seed(3)
+    general = model._multistep_target(data, ent_coef)
+    th.testing.assert_close(fast.targets, general.targets, rtol=1e-5, atol=1e-5)
+    assert th.equal(fast.lengths, general.lengths) and th.equal(fast.traces, general.traces)
+    assert fast.disagreement is None and general.disagreement is None
+    # a subclass of NStep keeps the general path (it may change the return)
+    monkeypatch.undo()
+
+    class Halved(NStep):
+        def returns(self, rewards, terminations, mask, next_values, q_taken, traces):
+            return 0.5 * super().returns(rewards, terminations, mask, next_values, q_taken, traces)
+
+    model.trace_operator = Halved(gamma=0.9)
+    assert not model._closed_form_nstep()
+    th.manual_seed(3)
+    th.testing.assert_close(model._multistep_target(data, ent_coef).targets, 0.5 * general.targets, rtol=1e-5, atol=1e-5)
 
 
 def test_td3_without_noise_is_deterministic_behaviour():

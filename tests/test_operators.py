@@ -22,7 +22,10 @@ from sb3_t4.operators import (
     discount_horizon,
     later_valid,
     make_operator,
+    nstep_return,
+    nstep_return_from_last,
     register_operator,
+    valid_lengths,
 )
 
 NAN = float("nan")
@@ -485,6 +488,24 @@ def test_pql_closed_form_handmade(length, done, expected):
     r = [1.0] * length
     term = [1.0 if (done and i == length - 1) else 0.0 for i in range(length)]
     assert closed_pql(0.5, 0.5, r, term, [2.0, 4.0, 8.0], length) == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [th.float32, th.float64])
+def test_nstep_return_from_last_matches_the_reference(dtype):
+    """The closed form the algorithms use for nstep, given V at the last valid step only."""
+    gamma = 0.93
+    inputs = blind(random_segments(64, 6, seed=5, dtype=dtype), "nstep")
+    ref_targets, _, _, _ = ref_batch("nstep", gamma, 1.0, inputs)
+    lengths = valid_lengths(inputs["mask"])
+    last = inputs["next_values"].gather(1, (lengths - 1)[:, None]).squeeze(1)
+    found = nstep_return_from_last(inputs["rewards"], inputs["terminations"], lengths, last, gamma)
+    assert found.dtype == dtype
+    th.testing.assert_close(found, th.tensor(ref_targets, dtype=dtype), rtol=1e-5, atol=1e-4)
+    # a termination inside the segment stops the return there (gamma 0.5: 1 + 0.5 * 2), as the recursion does
+    rewards, terminations = th.tensor([[1.0, 2.0, 4.0]]), th.tensor([[0.0, 1.0, 0.0]])
+    found = nstep_return_from_last(rewards, terminations, th.tensor([3]), th.tensor([100.0]), 0.5)
+    general = nstep_return(rewards, terminations, th.ones(1, 3), th.tensor([[NAN, NAN, 100.0]]), 0.5)
+    assert found.item() == general.item() == 2.0
 
 
 def test_retrace_closed_form_handmade():

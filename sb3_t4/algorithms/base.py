@@ -25,12 +25,14 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_t4.buffers import DictObs, Observations, SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import (
+    NStep,
     TraceOperator,
     TraceResult,
     check_disagreement,
     check_lambda,
     effective_lengths,
     make_operator,
+    nstep_return_from_last,
     operator_class,
 )
 
@@ -323,6 +325,20 @@ class MultiStepMixin(_Host):
         :return: the operator's result; ``targets`` is ``[B]``, or ``[B, N]`` for a critic with ``N`` quantiles
         """
 
+    def _closed_form_nstep(self) -> bool:
+        """
+        Whether the target is the built-in uncorrected n-step return, which reads ``V`` at the last valid step of
+        each segment only: the algorithms then evaluate that one row per segment and take the return in closed form
+        (:meth:`_nstep_result`), without the ``[B, K]`` book-keeping of the general path (same targets).
+        """
+        return type(self.trace_operator) is NStep
+
+    def _nstep_result(self, data: SequenceSamples, lengths: th.Tensor, last_values: th.Tensor) -> TraceResult:
+        """The :class:`TraceResult` of :class:`~sb3_t4.operators.NStep` given ``V`` at each segment's last valid step."""
+        op = self.trace_operator
+        targets = nstep_return_from_last(data.rewards, data.terminations, lengths, last_values, op.gamma)
+        return TraceResult(targets, lengths, op.traces(data.mask).coefs, None)
+
     def _target_rows(self, traces: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
         """
         Which rows the operator will read: ``next_values`` at ``i < E`` (only ``i = E - 1``
@@ -473,6 +489,16 @@ def set_random_state(model: MultiStepMixin, state: dict[str, Any]) -> None:
 def flat_rows(rows: th.Tensor) -> th.Tensor:
     """The ``True`` entries of a ``[B, K]`` bool tensor as flat indices ``b * K + i`` ``[n]``, in row-major order."""
     return rows.reshape(-1).nonzero().squeeze(1)
+
+
+def last_rows(mask: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The valid lengths ``L`` ``[B]`` of a ``[B, K]`` mask whose valid entries are a prefix (as the buffer samples them)
+    and the flat indices ``b * K + L_b - 1`` (:func:`flat_rows` order) of each segment's last valid row.
+    """
+    batch, horizon = mask.shape
+    lengths = (mask > 0).sum(dim=1)
+    return lengths, th.arange(batch, device=mask.device) * horizon + (lengths - 1)
 
 
 def take_rows(x: Observations, index: th.Tensor) -> Observations:
