@@ -197,6 +197,7 @@ def cap_ablation_figures(
                 ax.set_xscale("log")
                 ax.set_xticks(caps)
                 ax.set_xticklabels([str(c) for c in caps])
+                ax.minorticks_off()  # the log axis's minor labels (4 x 10^0, ...) would crowd the K ticks
                 ax.set_title(f"{env}: {score} normalised score")
                 ax.set_xlabel("cap length K")
                 ax.grid(alpha=0.3)
