@@ -297,21 +297,25 @@ def test_wall_clock_curves_wall_times_and_an_ablation_across_presets(tmp_path):
     assert rows[("sb3_nstep", 5)]["steps"] == 4000
 
 
+def short_ablation_run(root: Path, seed: int) -> None:
+    """SB3's n_steps=3 (final 0.3) in a preset of its own, 3000 steps long: its evaluations stop there."""
+    run = fake_run(
+        root, "sac_n3", "sac", "Hopper-v5", seed, returns_of(0.3 * RAMP, HOPPER), config={"n_steps": 3}, preset="abl"
+    )
+    npz = next(run.glob("zoo/*/*/evaluations.npz"))
+    data = dict(np.load(npz))
+    np.savez(npz, timesteps=STEPS[:3], results=data["results"][:3], ep_lengths=data["ep_lengths"][:3])
+    record = json.loads((run / DONE).read_text())
+    (run / DONE).write_text(json.dumps(dict(record, steps=3000)))
+
+
 def test_cap_ablation_reads_every_k_at_the_shortest_budget(tmp_path):
     root = tmp_path / "logs"
     for seed in range(2):
         fake_run(
             root, "sac_n5", "sac", "Hopper-v5", seed, returns_of(0.5 * RAMP, HOPPER), config={"n_steps": 5}, preset="hopper"
         )
-        short = fake_run(
-            root, "sac_n3", "sac", "Hopper-v5", seed, returns_of(0.3 * RAMP, HOPPER), config={"n_steps": 3}, preset="abl"
-        )
-        # the ablation run is 3000 steps long: its evaluations stop there
-        npz = next(short.glob("zoo/*/*/evaluations.npz"))
-        data = dict(np.load(npz))
-        np.savez(npz, timesteps=STEPS[:3], results=data["results"][:3], ep_lengths=data["ep_lengths"][:3])
-        record = json.loads((short / DONE).read_text())
-        (short / DONE).write_text(json.dumps(dict(record, steps=3000)))
+        short_ablation_run(root, seed)
     result = analysis.analyze(root, tmp_path / "out", reps=100, command="budgets")
     rows = {r["cap_length"]: r for r in result["ablation"]}
     # K=5 read at 3000 steps: 0.5 * 0.75; its full-budget final (0.5) stays in the main tables
@@ -329,14 +333,7 @@ def test_score_comparisons_leave_out_the_variants_run_at_a_shorter_budget(tmp_pa
         fake_run(
             root, "sac_n5", "sac", "Hopper-v5", seed, returns_of(0.5 * RAMP, HOPPER), config={"n_steps": 5}, preset="hopper"
         )
-        short = fake_run(
-            root, "sac_n3", "sac", "Hopper-v5", seed, returns_of(0.3 * RAMP, HOPPER), config={"n_steps": 3}, preset="abl"
-        )
-        npz = next(short.glob("zoo/*/*/evaluations.npz"))
-        data = dict(np.load(npz))
-        np.savez(npz, timesteps=STEPS[:3], results=data["results"][:3], ep_lengths=data["ep_lengths"][:3])
-        record = json.loads((short / DONE).read_text())
-        (short / DONE).write_text(json.dumps(dict(record, steps=3000)))
+        short_ablation_run(root, seed)
     out = tmp_path / "out"
     result = analysis.analyze(root, out, reps=100, command="budgets")
     # the aggregates and the probability of improvement compare the 4000-step variants only

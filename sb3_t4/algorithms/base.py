@@ -25,14 +25,12 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_t4.buffers import DictObs, Observations, SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import (
-    NStep,
     TraceOperator,
     TraceResult,
     check_disagreement,
     check_lambda,
     effective_lengths,
     make_operator,
-    nstep_return_from_last,
     operator_class,
 )
 
@@ -324,20 +322,6 @@ class MultiStepMixin(_Host):
         :param ent_coef: SAC's entropy coefficient (``None`` for the backbones without one)
         :return: the operator's result; ``targets`` is ``[B]``, or ``[B, N]`` for a critic with ``N`` quantiles
         """
-
-    def _closed_form_nstep(self) -> bool:
-        """
-        Whether the target is the built-in uncorrected n-step return, which reads ``V`` at the last valid step of
-        each segment only: the algorithms then evaluate that one row per segment and take the return in closed form
-        (:meth:`_nstep_result`), without the ``[B, K]`` book-keeping of the general path (same targets).
-        """
-        return type(self.trace_operator) is NStep
-
-    def _nstep_result(self, data: SequenceSamples, lengths: th.Tensor, last_values: th.Tensor) -> TraceResult:
-        """The :class:`TraceResult` of :class:`~sb3_t4.operators.NStep` given ``V`` at each segment's last valid step."""
-        op = self.trace_operator
-        targets = nstep_return_from_last(data.rewards, data.terminations, lengths, last_values, op.gamma)
-        return TraceResult(targets, lengths, op.traces(data.mask).coefs, None)
 
     def _target_rows(self, traces: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
         """

@@ -6,17 +6,28 @@ including SB3's uniform warm-up and Gaussian action noise, and the stacked pass 
 from __future__ import annotations
 
 from abc import abstractmethod
+from typing import NamedTuple
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.noise import ActionNoise
 
-from sb3_t4.algorithms.base import MultiStepMixin, flat_rows, put_rows, take_rows
+from sb3_t4.algorithms.base import MultiStepMixin, flat_rows, last_rows, put_rows, take_rows
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import is_gaussian_noise, noise_gaussian, uniform_log_prob, uniform_plus_noise_log_prob
-from sb3_t4.operators import TraceOperator, operator_class
+from sb3_t4.operators import NStep, TraceOperator, TraceResult, Traces, nstep_return_from_last, operator_class
 
-__all__ = ["ContinuousMultiStepMixin", "check_behaviour_noise"]
+__all__ = ["ContinuousMultiStepMixin", "TargetRows", "check_behaviour_noise"]
+
+
+class TargetRows(NamedTuple):
+    """The rows a target evaluates (:meth:`ContinuousMultiStepMixin._target_plan`)."""
+
+    traces: Traces | None  # None: the closed-form n-step return (no traces drawn, no [B, K] values)
+    v_rows: th.Tensor | None  # [B, K] bool, the bootstrap rows (None with the closed-form n-step return)
+    q_rows: th.Tensor | None  # [B, K] bool, the rows of q_taken (None when the operator does not read it)
+    lengths: th.Tensor  # [B] effective lengths
+    v_index: th.Tensor  # the bootstrap rows, flat (flat_rows order)
 
 
 class ContinuousMultiStepMixin(MultiStepMixin):
@@ -85,6 +96,34 @@ class ContinuousMultiStepMixin(MultiStepMixin):
 
         :param noise: mean and std ``[n_envs, d]`` of the action noise's next draw (``None`` without noise)
         """
+
+    def _closed_form_nstep(self) -> bool:
+        """
+        Whether the target is the built-in uncorrected n-step return, which reads ``V`` at the last valid step of
+        each segment only: the target then evaluates that one row per segment and takes the return in closed form,
+        without the ``[B, K]`` book-keeping of the general path (same targets).
+        """
+        return type(self.trace_operator) is NStep
+
+    def _target_plan(self, mask: th.Tensor, log_pi: th.Tensor | None, log_mu: th.Tensor | None) -> TargetRows:
+        """The operator's traces and the rows of the values it reads, for the segments of the bool ``mask`` [B, K]."""
+        if self._closed_form_nstep():
+            lengths, v_index = last_rows(mask)
+            return TargetRows(None, None, None, lengths, v_index)
+        traces = self.trace_operator.traces(mask, log_pi=log_pi, log_mu=log_mu)
+        v_rows, q_rows, lengths = self._target_rows(traces.coefs)
+        return TargetRows(traces, v_rows, q_rows, lengths, flat_rows(v_rows))
+
+    def _complete_target(
+        self, data: SequenceSamples, rows: TargetRows, values: th.Tensor, q_taken: th.Tensor | None
+    ) -> TraceResult:
+        """The targets, given the bootstrap values ``values`` ``[n]`` at ``rows.v_index`` and ``q_taken``."""
+        op = self.trace_operator
+        if rows.traces is None:  # the closed-form n-step return
+            targets = nstep_return_from_last(data.rewards, data.terminations, rows.lengths, values, op.gamma)
+            return TraceResult(targets, rows.lengths, op.traces(data.mask).coefs, None)
+        next_values = put_rows((data.mask.shape[0], data.mask.shape[1]), rows.v_index, values)
+        return op.complete(rows.traces, data.rewards, data.terminations, data.mask, next_values, q_taken, rows.lengths)
 
     def _target_critic_rows(
         self, data: SequenceSamples, v_index: th.Tensor, next_actions: th.Tensor, q_rows: th.Tensor | None

@@ -12,7 +12,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import flat_rows, last_rows, put_rows, put_successors, take_rows
+from sb3_t4.algorithms.base import flat_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import squashed_gaussian_log_prob_np
@@ -113,30 +113,21 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
             dist = self.actor.action_dist.proba_distribution(mean, log_std)
             successor_actions = take_rows(data.actions, (valid + 1).clamp(max=mask.numel() - 1))  # a_{i+1} beside s_{i+1}
             log_pi = put_successors(shape, valid, dist.log_prob(successor_actions))
-        if self._closed_form_nstep():  # V at s_L only: one row per segment, the return in closed form
-            traces, q_rows = None, None
-            lengths, v_index = last_rows(mask)
-        else:
-            log_mu = data.log_probs if op.reads_behaviour else None
-            traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
-            v_rows, q_rows, lengths = self._target_rows(traces.coefs)
-            v_index = flat_rows(v_rows)
+        rows = self._target_plan(mask, log_pi, data.log_probs if op.reads_behaviour else None)
 
         if dist is None:
             # (with gSDE, dist_kwargs carries the latent features of these rows)
-            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(take_rows(data.next_observations, v_index))
+            next_observations = take_rows(data.next_observations, rows.v_index)
+            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(next_observations)
             next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
         else:
             # a~ drawn from the distribution of the valid rows (the one that gave log_pi), kept at the bootstrap rows
-            keep = v_rows.reshape(-1)[valid]
+            keep = rows.v_rows.reshape(-1)[valid]  # type: ignore[union-attr]
             all_actions = dist.sample()
             all_log_prob = dist.log_prob(all_actions, dist.gaussian_actions)
             next_actions, next_log_prob = all_actions[keep], all_log_prob[keep]
-        bootstrap, q_taken = self._target_critic_rows(data, v_index, next_actions, q_rows)
-        if traces is None:
-            return self._nstep_result(data, lengths, bootstrap - ent_coef * next_log_prob)
-        next_values = put_rows(shape, v_index, bootstrap - ent_coef * next_log_prob)
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, lengths)
+        bootstrap, q_taken = self._target_critic_rows(data, rows.v_index, next_actions, rows.q_rows)
+        return self._complete_target(data, rows, bootstrap - ent_coef * next_log_prob, q_taken)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """As :meth:`stable_baselines3.SAC.train`, except the critic target comes from :meth:`_multistep_target`."""

@@ -12,7 +12,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import flat_rows, last_rows, put_rows, put_successors, take_rows
+from sb3_t4.algorithms.base import flat_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import clipped_gaussian_log_prob, clipped_gaussian_log_prob_np
@@ -111,27 +111,17 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
             log_pi = put_successors(
                 shape, valid, clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
             )
-        if self._closed_form_nstep():  # V at s_L only: one row per segment, the return in closed form
-            traces, q_rows = None, None
-            lengths, v_index = last_rows(mask)
-        else:
-            log_mu = data.log_probs if op.reads_behaviour else None
-            traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
-            v_rows, q_rows, lengths = self._target_rows(traces.coefs)
-            v_index = flat_rows(v_rows)
+        rows = self._target_plan(mask, log_pi, data.log_probs if op.reads_behaviour else None)
 
         if target_means is None:
-            means_v = self.actor_target(take_rows(data.next_observations, v_index))
+            means_v = self.actor_target(take_rows(data.next_observations, rows.v_index))
         else:
-            means_v = target_means[v_rows.reshape(-1)[valid]]
+            means_v = target_means[rows.v_rows.reshape(-1)[valid]]  # type: ignore[union-attr]
         smoothing = th.empty_like(means_v).normal_(0, self.target_policy_noise)
         smoothing = smoothing.clamp(-self.target_noise_clip, self.target_noise_clip)
         next_actions = (means_v + smoothing).clamp(-1, 1)
-        bootstrap, q_taken = self._target_critic_rows(data, v_index, next_actions, q_rows)
-        if traces is None:
-            return self._nstep_result(data, lengths, bootstrap)
-        next_values = put_rows(shape, v_index, bootstrap)
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, lengths)
+        bootstrap, q_taken = self._target_critic_rows(data, rows.v_index, next_actions, rows.q_rows)
+        return self._complete_target(data, rows, bootstrap, q_taken)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """As :meth:`stable_baselines3.TD3.train`, except the critic target comes from :meth:`_multistep_target`."""
