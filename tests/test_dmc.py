@@ -121,6 +121,15 @@ def test_sparse_preset():
     assert 1.5 < presets.estimate_cost(preset)["core_hours"] < 2.5  # about an hour with 2 workers
 
 
+def test_sparse_catch_preset_runs_the_sparse_variants_on_catch():
+    preset, sparse = presets.get_preset("sparse-catch"), presets.get_preset("sparse")
+    assert preset.variants == sparse.variants and (preset.t4, preset.baselines) == (sparse.t4, sparse.baselines)
+    (budget,) = preset.envs
+    assert (budget.env, budget.steps, budget.eval_freq, budget.eval_episodes) == (CATCH, 20_000, 1_000, 5)
+    assert preset.seeds == (0, 1, 2, 3, 4) and dict(budget.params) == dict(sparse.envs[0].params)
+    assert 1.2 < presets.estimate_cost(preset)["core_hours"] < 2.2  # about an hour with 2 workers
+
+
 def test_dmc_references():
     reference = references.reference_for(SWINGUP)
     assert reference is not None and reference.random is None and reference.expert == 1000.0

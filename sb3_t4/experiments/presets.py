@@ -242,6 +242,37 @@ SPARSE = Preset(
 )
 
 
+#: The second sparse task: DeepMind Control's ball-in-cup catch (reward 1 only while the ball is in the cup). One-step
+#: SAC first catches the ball after about 12k steps, so a short budget with frequent evaluations compares learning speed.
+SPARSE_CATCH_ENV = "dmc-ball_in_cup-catch-v0"
+
+#: Figure 5 (top) on a sparse task the baselines learn at this machine's budget: the sparse preset's variants, 20k steps,
+#: 5 seeds, an evaluation every 1000 steps.
+SPARSE_CATCH = Preset(
+    name="sparse-catch",
+    description=(
+        "The paper's Figure 5 (top) on a sparse task that one-step SAC learns within the budget: DeepMind Control's "
+        f"ball_in_cup catch ({SPARSE_CATCH_ENV}, pip install 'sb3_t4[dmc]'), the packaged DMC hyperparameters "
+        "(learning_starts 5000), 20k env steps (20 episodes), 5 seeds, evaluation every 1000 steps (5 episodes); the "
+        "sparse preset's variants, every one with torch's fused Adam. 25 runs, about an hour with 2 workers on an "
+        "otherwise idle 2-core CPU."
+    ),
+    variants=SPARSE.variants,
+    envs=(
+        EnvBudget(
+            SPARSE_CATCH_ENV,
+            steps=20_000,
+            eval_freq=1_000,
+            eval_episodes=5,
+            params=_params(policy_kwargs=HOPPER_POLICY_KWARGS),
+        ),
+    ),
+    seeds=(0, 1, 2, 3, 4),
+    t4=SPARSE.t4,
+    baselines=SPARSE.baselines,
+)
+
+
 def _build_presets() -> dict[str, Preset]:
     """The presets for the operators registered now (``quick`` and ``paper`` include every registered operator)."""
     quick_variants = _operators("sac")
@@ -306,6 +337,7 @@ def _build_presets() -> dict[str, Preset]:
             seeds=(0, 1, 2),
         ),
         "sparse": SPARSE,
+        "sparse-catch": SPARSE_CATCH,
         "paper": Preset(
             name="paper",
             description=(
