@@ -1,6 +1,9 @@
 import torch as th
 from stable_baselines3.common.logger import Logger
 
+import sb3_t4_zoo_hook
+from sb3_t4.experiments.runner import single_thread_env
+
 # The networks in the tests are tiny: one thread is fastest and avoids oversubscribing small CI machines.
 th.set_num_threads(1)
 
@@ -14,3 +17,10 @@ def same_start(ours, theirs) -> None:
     theirs.policy.load_state_dict(ours.policy.state_dict())
     for model in (ours, theirs):
         model.set_logger(Logger(folder=None, output_formats=[]))
+
+
+def zoo_env(**extra: str) -> dict[str, str]:
+    """A zoo subprocess's environment in a test: one thread, warnings off, the import hook on unless ``extra`` says."""
+    env = single_thread_env()
+    env.pop(sb3_t4_zoo_hook.ENV_VAR, None)
+    return {**env, **extra}

@@ -39,7 +39,7 @@ import yaml
 from sb3_t4.experiments import EnvBudget, Preset, Variant
 from sb3_t4.experiments.__main__ import main
 from sb3_t4.experiments.backends import BackendError, RayBackend, SlurmBackend, make_backend, parse_slurm_time
-from sb3_t4.experiments.runner import DONE, RunSpec, plan, run_preset
+from sb3_t4.experiments.runner import DONE, RunSpec, plan, run_preset, single_thread_env
 
 STEPS = 600  # three Pendulum episodes: the Monitor counts 200 and 400 steps while the run goes on
 TINY_PARAMS = (("policy_kwargs", "dict(net_arch=[16])"), ("learning_starts", "100"), ("buffer_size", "1000"))
@@ -77,7 +77,7 @@ CLI_RUN = [
     "--params",
     *(f"{key}:{value}" for key, value in TINY_PARAMS),
 ]
-ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+ENV = single_thread_env()
 
 
 def spec_of(preset: Preset, variant: str) -> RunSpec:

@@ -8,7 +8,6 @@ Needs dm-control and shimmy (the ``dmc`` extra, also in ``tests``).
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,8 +17,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
+from conftest import zoo_env
 
-import sb3_t4_zoo_hook
 from sb3_t4 import SACMultiStep, envs
 from sb3_t4.experiments import presets, references
 from sb3_t4.experiments.runner import TRACE_KEYS, baseline_config
@@ -81,8 +80,7 @@ def test_sac_multistep_trains_on_a_dmc_id_directly():
 
 def test_sac_t4_through_the_zoo(tmp_path: Path):
     """The runner's route: ``python -m rl_zoo3.train`` without --gym-packages (the import hook registers the ids)."""
-    env = {key: value for key, value in os.environ.items() if key != sb3_t4_zoo_hook.ENV_VAR}
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    env = zoo_env()
     command = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac_t4", "--env", SWINGUP, "-n", "300", "--seed", "0"]
     command += ["-f", "logs", "--eval-freq", "200", "--eval-episodes", "1", "--n-eval-envs", "1", "--num-threads", "1"]
     command += ["-params", "learning_starts:100", "policy_kwargs:dict(net_arch=[32])", "disagreement:'coupling'"]

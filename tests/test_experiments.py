@@ -10,7 +10,6 @@ Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +20,7 @@ import pytest
 import yaml
 
 from sb3_t4.experiments import analysis, presets, references
-from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan
+from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan, single_thread_env
 
 HOPPER = references.REFERENCES["Hopper"]
 WALKER = references.REFERENCES["Walker2d"]
@@ -407,7 +406,7 @@ def test_commands_and_baseline_yaml():
 
 
 def benchmark(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    env = single_thread_env()
     command = [sys.executable, "-m", "sb3_t4.experiments", *args]
     result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

@@ -10,7 +10,6 @@ or a stop at an episode boundary of an env whose reset does not depend on its ra
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import zoo_env
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.save_util import load_from_zip_file
@@ -245,8 +245,7 @@ def test_a_fresh_env_mid_episode_starts_a_new_episode_and_cuts_the_segments(tmp_
 
 
 def zoo(*args: str, cwd: Path) -> subprocess.Popen:
-    env = {key: value for key, value in os.environ.items() if key != "SB3_T4_NO_ZOO_HOOK"}
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+    env = zoo_env()
     command = [sys.executable, "-m", "rl_zoo3.train", *args]
     return subprocess.Popen(command, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

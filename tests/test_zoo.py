@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,6 +22,7 @@ import optuna
 import pytest
 import rl_zoo3  # noqa: F401
 import yaml
+from conftest import zoo_env
 
 import sb3_t4
 import sb3_t4_zoo_hook
@@ -41,16 +41,10 @@ CLASSIC_CONTROL = ("CartPole-v1", "LunarLander-v3", "MountainCar-v0", "Acrobot-v
 TRACE_KEYS = ("operator", "cap_length", "lambda_", "disagreement")
 
 
-def environment(**extra: str) -> dict[str, str]:
-    env = {key: value for key, value in os.environ.items() if key != sb3_t4_zoo_hook.ENV_VAR}
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **extra)
-    return env
-
-
 def python(*args: str, cwd: Path, check: bool = True, **extra_env: str) -> subprocess.CompletedProcess:
     """``python ARGS`` in ``cwd``; on an unexpected exit status, fail with the end of its output."""
     result = subprocess.run(
-        [sys.executable, *args], cwd=cwd, env=environment(**extra_env), capture_output=True, text=True, timeout=TIMEOUT
+        [sys.executable, *args], cwd=cwd, env=zoo_env(**extra_env), capture_output=True, text=True, timeout=TIMEOUT
     )
     if check and result.returncode != 0:
         pytest.fail(
@@ -63,7 +57,7 @@ def python_concurrently(*commands: list[str], cwd: Path) -> list[str]:
     """``python COMMAND`` for each command, all at once; fail unless every one exits with 0; their outputs."""
     workers = [
         subprocess.Popen(
-            [sys.executable, *command], cwd=cwd, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            [sys.executable, *command], cwd=cwd, env=zoo_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
         )
         for command in commands
     ]
@@ -443,7 +437,7 @@ def test_two_workers_share_one_study_and_trial_id_replays_a_trial(tmp_path):
         subprocess.Popen(
             [sys.executable, *command.split(), "-f", f"logs_{worker}", "--seed", str(worker)],
             cwd=tmp_path,
-            env=environment(),
+            env=zoo_env(),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

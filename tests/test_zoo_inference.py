@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 import pickle
 import re
 import subprocess
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 import rl_zoo3
 import torch as th
+from conftest import zoo_env
 
 from sb3_t4 import DQNMultiStep, SACMultiStep, TD3MultiStep
 from sb3_t4.zoo import register
@@ -118,15 +118,9 @@ finally:
 """
 
 
-def environment() -> dict[str, str]:
-    env = {key: value for key, value in os.environ.items() if key != "SB3_T4_NO_ZOO_HOOK"}
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", MPLBACKEND="Agg")
-    return env
-
-
 def run(*args: str, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
     result = subprocess.run(
-        [sys.executable, *args], cwd=cwd, env=environment(), capture_output=True, text=True, timeout=TIMEOUT
+        [sys.executable, *args], cwd=cwd, env=zoo_env(MPLBACKEND="Agg"), capture_output=True, text=True, timeout=TIMEOUT
     )
     if check and result.returncode != 0:
         pytest.fail(

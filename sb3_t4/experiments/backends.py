@@ -55,6 +55,7 @@ from sb3_t4.experiments.runner import (
     _Job,
     execute_run,
     monitor_steps,
+    single_thread_env,
     write_done,
 )
 
@@ -724,7 +725,7 @@ def run_command(arguments: list[str], folder: str, extra_env: dict[str, str] | N
     command = [sys.executable, *arguments]
     path = Path(folder)
     path.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **(extra_env or {}))
+    env = single_thread_env(**(extra_env or {}))
     with open(path / "train.log", "w") as log:
         log.write("$ " + " ".join(command) + "\n")
         log.flush()

@@ -206,6 +206,11 @@ def write_done(folder: Path, record: dict[str, Any]) -> None:
     os.replace(temporary, folder / DONE)
 
 
+def single_thread_env(**extra: str) -> dict[str, str]:
+    """This process's environment for a child run: one BLAS / OpenMP thread, Python warnings off, plus ``extra``."""
+    return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **extra)
+
+
 def _die_with_parent() -> Callable[[], None] | None:
     """
     A ``preexec_fn`` that makes the child receive SIGKILL when the thread that started it dies (Linux's
@@ -238,7 +243,7 @@ class _Job:
         self.spec, self.folder = spec, folder
         prepare_folder(spec, folder)
         self.command = spec.command(folder)
-        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **extra_env)
+        env = single_thread_env(**extra_env)
         self.log: TextIO = open(folder / "train.log", "w")
         self.log.write("$ " + " ".join(self.command) + "\n")
         self.log.flush()

@@ -39,6 +39,7 @@ from sb3_t4.experiments.backends import (
     parse_slurm_time,
     run_command,
 )
+from sb3_t4.experiments.runner import single_thread_env
 
 __all__ = ["add_arguments", "main", "open_storage", "retrain_command", "tune", "worker_arguments"]
 
@@ -189,7 +190,7 @@ class _LocalWorkers:
             command = [sys.executable, *arguments]
             log.write("$ " + " ".join(command) + "\n")
             log.flush()
-            env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore")
+            env = single_thread_env()
             process = subprocess.Popen(
                 command, cwd=folder, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
             )
