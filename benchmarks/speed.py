@@ -507,7 +507,8 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         f"{args.repeats} rounds per "
         "backbone and batch size; a round runs SB3's backbone first (fused Adam, then default Adam), the other "
         "configurations in a freshly shuffled order, and the two backbone runs again last; each ratio is the row's time "
-        "per step over the mean of the two bracketing runs of its reference in the same round; speeds are medians over all timed chunks, ratios are medians over rounds "
+        "per step over the mean of the two bracketing runs of its reference in the same round; speeds are medians over all "
+        "timed chunks, ratios are medians over rounds "
         "(quartiles of the within-round ratios in brackets)",
         "- optimizers: every SB3 row named *fused Adam* gets `optimizer_kwargs=dict(fused=True)` through "
         "`policy_kwargs`; the multi-step rows use their default, which is the same fused Adam (torch's fused "
