@@ -258,15 +258,7 @@ SPARSE_CATCH = Preset(
         "otherwise idle 2-core CPU."
     ),
     variants=SPARSE.variants,
-    envs=(
-        EnvBudget(
-            SPARSE_CATCH_ENV,
-            steps=20_000,
-            eval_freq=1_000,
-            eval_episodes=5,
-            params=_params(policy_kwargs=HOPPER_POLICY_KWARGS),
-        ),
-    ),
+    envs=(dataclasses.replace(SPARSE.envs[0], env=SPARSE_CATCH_ENV, steps=20_000, eval_freq=1_000),),
     seeds=(0, 1, 2, 3, 4),
     t4=SPARSE.t4,
     baselines=SPARSE.baselines,
