@@ -222,6 +222,7 @@ def test_inference_load_is_one_shot_and_registered_once(trained):
 # The collecting thread sleeps 10 ms per step: torch releases the GIL around every op, so without the sleep a
 # training thread waits for the collecting one at each op, and on a busy machine a 20-step update can outlast the
 # whole 500 steps after learning_starts, leaving no logged update to check.
+ZOO_CLASSES = {"sac_t4": SACMultiStep, "td3_t4": TD3MultiStep}
 PARALLEL = "callback:[{'rl_zoo3.callbacks.ParallelTrainCallback': {'gradient_steps': 20, 'sleep_time': 0.01}}]"
 
 
@@ -241,6 +242,18 @@ def test_parallel_training_trains_with_the_multistep_target(algo, cls, tmp_path)
     model = cls.load(tmp_path / "logs" / algo / "Pendulum-v1_1" / "Pendulum-v1.zip", device="cpu")
     assert model._n_updates > 0 and model.num_timesteps == 600
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
+
+
+@pytest.mark.parametrize("algo", ["sac_t4", "td3_t4"])
+def test_parallel_training_run_that_ends_before_learning_starts_exits_cleanly(algo, tmp_path):
+    """
+    A budget below learning_starts (the packaged Pendulum YAML's 10000 for TD3): no update thread is ever started, and
+    the run still ends with rc 0 and a saved model (the zoo's own callback fails there on the thread it never made).
+    """
+    command = f"-m rl_zoo3.train --algo {algo} --env Pendulum-v1 -n 300 --seed 0 -f logs --eval-freq -1"
+    run(*command.split(), "-params", "learning_starts:1000", "policy_kwargs:dict(net_arch=[16])", PARALLEL, cwd=tmp_path)
+    model = ZOO_CLASSES[algo].load(tmp_path / "logs" / algo / "Pendulum-v1_1" / "Pendulum-v1.zip", device="cpu")
+    assert model.num_timesteps == 300 and model._n_updates == 0
 
 
 def test_parallel_training_refuses_dqn_at_start(tmp_path):

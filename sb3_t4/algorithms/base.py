@@ -8,6 +8,7 @@ the discrete one (epsilon-greedy densities, greedy targets) :mod:`sb3_t4.algorit
 
 from __future__ import annotations
 
+import copy
 import inspect
 import pathlib
 import random
@@ -264,12 +265,12 @@ class MultiStepMixin(_Host):
         """
         resets_env = reset_num_timesteps or self._last_obs is None
         noise = self.action_noise
-        if not resets_env:
-            self.action_noise = None  # hide it from SB3's reset
-        try:
-            result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        finally:
-            self.action_noise = noise
+        # SB3 may replace the noise (a VectorizedActionNoise for several envs) and then resets it: keep the first, undo
+        # the second. A noise SB3 has just built is new anyway, and so is its state.
+        kept = None if resets_env or noise is None else copy.deepcopy(noise.__dict__)
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if kept is not None and self.action_noise is noise:
+            noise.__dict__.update(kept)
         if resets_env and isinstance(self.replay_buffer, SequenceReplayBuffer):
             self.replay_buffer.end_streams()
         return result

@@ -14,6 +14,8 @@ then ends normally without a single gradient step), and the zoo refuses every ot
   action noise;
 - accept the SAC and TD3 backbones (their target networks and delayed updates live in ``train``, which runs on the
   copy);
+- end cleanly when the run stops before ``learning_starts`` (the zoo's callback then fails on the thread it never
+  started);
 - refuse DQN and QR-DQN at the start of ``learn`` with a ``ValueError``: their target network is updated in
   ``_on_step`` of the collecting model, whose weights the callback overwrites with the copy's, so the copy's target
   network would never move.
@@ -99,6 +101,16 @@ def _on_rollout_end(self: Any) -> None:
             self.train()
 
 
+def _on_training_end(self: Any) -> None:
+    """The zoo's ``_on_training_end`` (wait for the training thread), also for a run that never started one (it ended
+    before ``learning_starts``): the zoo's reads ``self.process``, which only its first update sets."""
+    process = getattr(self, "process", None)
+    if process is not None:
+        if self.verbose > 0:
+            print("Waiting for training thread to terminate")
+        process.join()
+
+
 def _dispatch(original: Any, replacement: Any) -> Any:
     @functools.wraps(original)
     def method(self: Any) -> None:
@@ -112,10 +124,15 @@ def _dispatch(original: Any, replacement: Any) -> Any:
 
 def patch_parallel_train_callback(callback_class: type) -> None:
     """
-    Route ``_init_callback`` and ``_on_rollout_end`` of ``callback_class`` (the zoo's ``ParallelTrainCallback``) to
-    the versions above when the model is one of sb3_t4's; each patch is applied once.
+    Route ``_init_callback``, ``_on_rollout_end`` and ``_on_training_end`` of ``callback_class`` (the zoo's
+    ``ParallelTrainCallback``) to the versions above when the model is one of sb3_t4's; each patch is applied once.
     """
-    for name, replacement in (("_init_callback", _init_callback), ("_on_rollout_end", _on_rollout_end)):
+    patches = (
+        ("_init_callback", _init_callback),
+        ("_on_rollout_end", _on_rollout_end),
+        ("_on_training_end", _on_training_end),
+    )
+    for name, replacement in patches:
         original = getattr(callback_class, name)
         if not getattr(original, _PATCHED, False):
             setattr(callback_class, name, _dispatch(original, replacement))
