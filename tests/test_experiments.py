@@ -386,6 +386,21 @@ def test_presets():
     assert cost["runs"] == len(paper_plan) and 1_000 < cost["core_hours"] < 10_000
 
 
+def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
+    walker = presets.get_preset("walker")
+    (budget,) = walker.envs
+    assert (budget.env, budget.steps, budget.eval_freq, budget.eval_episodes) == ("Walker2d-v5", 100_000, 5_000, 10)
+    assert {v.name for v in walker.variants} == {"sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling"}
+    assert walker.seeds == (0, 1, 2, 3, 4) and walker.t4 == ("sac_t4", "sac_t4_coupling")
+    assert set(walker.t4) | set(walker.baselines) == {v.name for v in walker.variants}
+    assert dict(budget.params) == dict(presets.HOPPER_BUDGET.params)  # fused Adam for every variant, as on Hopper
+    commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(walker) if spec.seed == 0}
+    assert commands["sac_t4_coupling"][commands["sac_t4_coupling"].index("--algo") + 1] == "sac_t4"
+    assert "disagreement:'coupling'" in commands["sac_t4_coupling"] and "n_steps:5" in commands["sac_n5"]
+    cost = presets.estimate_cost(walker)
+    assert cost["runs"] == 25 and 6 < cost["core_hours"] < 11
+
+
 def test_commands_and_baseline_yaml():
     quick = presets.get_preset("quick")
     specs = {(spec.variant.name, spec.env): spec for spec in plan(quick) if spec.seed == 1}

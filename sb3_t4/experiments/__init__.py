@@ -1,6 +1,6 @@
 """
 Experiments: a benchmark runner over RL Zoo (local processes, Ray tasks or Slurm job arrays: :mod:`.backends`),
-presets (``quick``, ``ablation``, ``hopper``, ``hopper-ablation``, ``sparse``, ``sparse-catch``, ``paper``) priced
+presets (``quick``, ``ablation``, ``hopper``, ``hopper-ablation``, ``sparse``, ``sparse-catch``, ``walker``, ``paper``) priced
 from finished runs (:mod:`.cost`), distributed Optuna tuning (:mod:`.tune`), the next-state discrepancy of the paper's
 Figure 5 (:mod:`.discrepancy`) and the analysis (:mod:`.analysis`: learning curves against steps and wall-clock time,
 IQM of normalised scores with stratified-bootstrap CIs, AUC, early budgets, probability of improvement, T4's

@@ -265,6 +265,30 @@ SPARSE_CATCH = Preset(
 )
 
 
+#: The mission's own task, Walker2d-v5, at 100k steps (the budget at which the sample-efficiency literature reports):
+#: the sparse preset's variants (the paper's Figure 4 comparison without Retrace, which Hopper already covers).
+WALKER_VARIANTS = ("sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling")
+
+WALKER = Preset(
+    name="walker",
+    description=(
+        "The mission's task at the sample-efficiency budget: Walker2d-v5 with the packaged MuJoCo hyperparameters "
+        "(Tables 2-3: batch 100, lr 1e-3, learning_starts 10000, K=5, lambda 0.7), 100k env steps, 5 seeds, evaluation "
+        "every 5k steps (10 episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-T4 with each proxy; every "
+        "variant with torch's fused Adam."
+    ),
+    variants=tuple(v for v in _operators("sac") if v.name in WALKER_VARIANTS),
+    envs=(
+        EnvBudget(
+            "Walker2d-v5", steps=100_000, eval_freq=5_000, eval_episodes=10, params=_params(policy_kwargs=HOPPER_POLICY_KWARGS)
+        ),
+    ),
+    seeds=(0, 1, 2, 3, 4),
+    t4=("sac_t4", "sac_t4_coupling"),
+    baselines=("sac", "sac_n5", "sac_pql"),
+)
+
+
 def _build_presets() -> dict[str, Preset]:
     """The presets for the operators registered now (``quick`` and ``paper`` include every registered operator)."""
     quick_variants = _operators("sac")
@@ -330,6 +354,7 @@ def _build_presets() -> dict[str, Preset]:
         ),
         "sparse": SPARSE,
         "sparse-catch": SPARSE_CATCH,
+        "walker": WALKER,
         "paper": Preset(
             name="paper",
             description=(
