@@ -292,11 +292,13 @@ def instrument(model: BaseAlgorithm, timers: Timers) -> None:
         timers.wrap(optimizer, "step", "optimizer.step")
         timers.wrap(optimizer, "zero_grad", "optimizer.zero_grad")
     timers.wrap(model, "_multistep_target", "_multistep_target")
-    timers.wrap(model, "_target_rows", "_target_rows")
+    timers.wrap(model, "_target_policy", "_target_policy")
+    timers.wrap(model, "_target_values", "_target_values")
     timers.wrap(model, "_accumulate_trace_stats", "_accumulate_trace_stats")
     operator = getattr(model, "trace_operator", None)
     timers.wrap(operator, "traces", "operator.traces")
     timers.wrap(operator, "returns", "operator.returns")
+    timers.wrap(operator, "returns_from_last", "operator.returns_from_last")
 
 
 def op_count(model: BaseAlgorithm, batch_size: int, steps: int) -> float:

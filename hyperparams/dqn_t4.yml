@@ -1,8 +1,8 @@
 # RL Zoo hyperparameters of dqn_t4: sb3_t4's DQNMultiStep with T4 (Time To Truncate Trajectory).
 #   python -m rl_zoo3.train --algo dqn_t4 --env CartPole-v1
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
-# any key, e.g. -params lambda_:0.9 cap_length:8 disagreement:"'coupling'".
-# operator, cap_length, lambda_ and disagreement are DQNMultiStep/QRDQNMultiStep arguments; the rest is SB3's.
+# any key, e.g. -params lambda_:0.9 cap_length:8 operator_kwargs:"dict(disagreement='coupling')".
+# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are DQNMultiStep/QRDQNMultiStep arguments; the rest is SB3's.
 #
 # Every entry is the zoo's own dqn.yml entry (rl_zoo3 2.9), unchanged, plus the trace parameters, so
 # that a run differs from --algo dqn (one-step DQN) by the target only:
@@ -32,7 +32,7 @@ atari: &atari-defaults
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
   lambda_: 1.0               # the paper's Appendix D.2 (Atari: update horizon 5, lambda 1)
-  disagreement: 'paper'      # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 PongNoFrameskip-v4:
   <<: *atari-defaults
@@ -59,7 +59,7 @@ CartPole-v1:
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
-  disagreement: 'paper'      # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 LunarLander-v3:
   n_timesteps: !!float 1e5
@@ -78,7 +78,7 @@ LunarLander-v3:
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
-  disagreement: 'paper'      # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 MountainCar-v0:
   n_timesteps: !!float 1.2e5
@@ -97,7 +97,7 @@ MountainCar-v0:
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
-  disagreement: 'paper'      # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 Acrobot-v1:
   n_timesteps: !!float 1e5
@@ -116,7 +116,7 @@ Acrobot-v1:
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
-  disagreement: 'paper'      # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 # Environments not listed above (the zoo's own "default")
 default:

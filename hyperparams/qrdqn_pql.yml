@@ -2,7 +2,7 @@
 #   python -m rl_zoo3.train --algo qrdqn_pql --env CartPole-v1
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8.
-# operator, cap_length, lambda_ and disagreement are DQNMultiStep/QRDQNMultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are DQNMultiStep/QRDQNMultiStep arguments; the rest is SB3's.
 #
 # Every entry is the zoo's own qrdqn.yml entry (rl_zoo3 2.9), unchanged, plus the trace parameters, so
 # that a run differs from --algo qrdqn (one-step QR-DQN) by the target only:

@@ -2,7 +2,7 @@
 #   python -m rl_zoo3.train --algo sac_pql --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8.
-# operator, cap_length, lambda_ and disagreement are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 

@@ -1,8 +1,8 @@
 # RL Zoo hyperparameters of td3_t4: sb3_t4's TD3MultiStep with T4 (Time To Truncate Trajectory).
 #   python -m rl_zoo3.train --algo td3_t4 --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
-# any key, e.g. -params lambda_:0.9 cap_length:8 disagreement:"'coupling'".
-# operator, cap_length, lambda_ and disagreement are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# any key, e.g. -params lambda_:0.9 cap_length:8 operator_kwargs:"dict(disagreement='coupling')".
+# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 
@@ -26,7 +26,7 @@ Hopper-v5: &mujoco-defaults
   operator: 't4'
   cap_length: 5
   lambda_: 0.7
-  disagreement: 'paper'  # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 HalfCheetah-v5:
   <<: *mujoco-defaults
@@ -65,7 +65,7 @@ Pendulum-v1:
   operator: 't4'
   cap_length: 5
   lambda_: 0.7
-  disagreement: 'paper'  # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 LunarLanderContinuous-v3:
   n_timesteps: !!float 3e5
@@ -82,7 +82,7 @@ LunarLanderContinuous-v3:
   operator: 't4'
   cap_length: 5
   lambda_: 0.7
-  disagreement: 'paper'  # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
 # Environments not listed above
 default:
@@ -95,4 +95,4 @@ default:
   operator: 't4'
   cap_length: 5
   lambda_: 0.7
-  disagreement: 'paper'  # or 'coupling'
+  # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)

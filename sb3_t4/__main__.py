@@ -7,6 +7,8 @@ Train ``SACMultiStep`` (T4 by default) on a small environment and print its eval
 from __future__ import annotations
 
 import argparse
+import ast
+from typing import Any
 
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -16,6 +18,17 @@ from sb3_t4.algorithms.sac import SACMultiStep
 from sb3_t4.operators import DISAGREEMENTS, OPERATORS
 
 
+def _option(parser: argparse.ArgumentParser, text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` of ``--operator-option``, the value as a Python literal when it reads as one."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        parser.error(f"--operator-option expects NAME=VALUE, got {text!r}")
+    try:
+        return name, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return name, value
+
+
 def main(argv: list[str] | None = None) -> float:
     parser = argparse.ArgumentParser(prog="python -m sb3_t4", description=__doc__.strip().splitlines()[0])
     parser.add_argument("--env", default="Pendulum-v1", help="Gymnasium id (continuous actions)")
@@ -23,7 +36,14 @@ def main(argv: list[str] | None = None) -> float:
     parser.add_argument("--steps", type=int, default=10_000, help="environment steps")
     parser.add_argument("--cap-length", type=int, default=5)
     parser.add_argument("--lambda", dest="lambda_", type=float, default=0.7)
-    parser.add_argument("--disagreement", default="paper", choices=DISAGREEMENTS)
+    parser.add_argument("--disagreement", default=None, choices=DISAGREEMENTS, help="T4's proxy (default: paper)")
+    parser.add_argument(
+        "--operator-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an option of the operator (operator_kwargs; VALUE read as a Python literal, else as a string), repeatable",
+    )
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -39,13 +59,16 @@ def main(argv: list[str] | None = None) -> float:
     if args.num_threads > 0:
         th.set_num_threads(args.num_threads)
 
+    operator_kwargs = dict(_option(parser, text) for text in args.operator_option)
+    if args.disagreement is not None:
+        operator_kwargs["disagreement"] = args.disagreement
     model = SACMultiStep(
         "MlpPolicy",
         args.env,
         operator=args.operator,
         cap_length=args.cap_length,
         lambda_=args.lambda_,
-        disagreement=args.disagreement,
+        operator_kwargs=operator_kwargs,
         learning_rate=args.learning_rate,
         seed=args.seed,
         verbose=0,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -136,16 +136,6 @@ class SequenceReplayBuffer(ReplayBuffer):
             )
         self.segment_length = int(segment_length)
         self.log_probs = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
-        self._staged_log_prob: np.ndarray | None = None
-
-    def stage_log_prob(self, log_prob: np.ndarray | None) -> None:
-        """
-        Set the behaviour log-probability used by the next :meth:`add` that gets none.
-
-        The algorithms call this right before SB3's ``_store_transition`` so that the
-        backbone's own storing logic (terminal observations, VecNormalize) is reused as is.
-        """
-        self._staged_log_prob = None if log_prob is None else np.asarray(log_prob, dtype=np.float32)
 
     def add(  # type: ignore[override]
         self,
@@ -160,20 +150,33 @@ class SequenceReplayBuffer(ReplayBuffer):
         """
         Store one transition per env.
 
-        :param log_prob: ``[n_envs]`` ``log beta(action | obs)`` of the stored action; when omitted, the
-            staged value (see :meth:`stage_log_prob`) or NaN (unknown; operators that read the
-            behaviour policy then cannot be used)
+        :param log_prob: ``[n_envs]`` ``log beta(action | obs)`` of the stored action; when omitted, NaN (unknown;
+            operators that read the behaviour policy then cannot be used) until :meth:`set_newest_log_prob` sets it
         """
-        if log_prob is None:
-            log_prob, self._staged_log_prob = self._staged_log_prob, None
-        if log_prob is None:
-            self.log_probs[self.pos] = np.nan
-        else:
-            log_prob = np.asarray(log_prob, dtype=np.float32).reshape(-1)
-            if log_prob.shape != (self.n_envs,):
-                raise ValueError(f"log_prob must have shape ({self.n_envs},), got {log_prob.shape}")
-            self.log_probs[self.pos] = log_prob
+        self._write_log_prob(self.pos, log_prob)
         super().add(obs, next_obs, action, reward, done, infos)
+
+    def set_newest_log_prob(self, log_prob: np.ndarray | None) -> None:
+        """
+        ``log beta`` ``[n_envs]`` of the transitions the last :meth:`add` stored (NaN for ``None``).
+
+        The algorithms call it right after SB3's ``_store_transition``, which stores the transition with the backbone's
+        own logic (terminal observations, VecNormalize) through :meth:`add`.
+        """
+        self._write_log_prob((self.pos - 1) % self.buffer_size, log_prob)
+
+    def _write_log_prob(self, slot: int, log_prob: np.ndarray | None) -> None:
+        if log_prob is None:
+            self.log_probs[slot] = np.nan
+            return
+        log_prob = np.asarray(log_prob, dtype=np.float32).reshape(-1)
+        if log_prob.shape != (self.n_envs,):
+            raise ValueError(f"log_prob must have shape ({self.n_envs},), got {log_prob.shape}")
+        self.log_probs[slot] = log_prob
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state.pop("_staged_log_prob", None)  # a buffer pickled by sb3_t4 0.1.0
+        self.__dict__.update(state)
 
     def end_streams(self) -> None:
         """
@@ -220,14 +223,14 @@ class SequenceReplayBuffer(ReplayBuffer):
     ) -> SequenceSamples:
         if length is not None and (not isinstance(length, (int, np.integer)) or length < 1):
             raise ValueError(f"length must be an integer >= 1, got {length!r}")
-        horizon = self.segment_length if length is None else min(int(length), self.segment_length)
+        k = self.segment_length if length is None else min(int(length), self.segment_length)
         env_indices = np.random.randint(0, self.n_envs, size=batch_inds.shape)  # [B]
-        return self._segments(batch_inds, env_indices, horizon, env)
+        return self._segments(batch_inds, env_indices, k, env)
 
     def _segments(
-        self, batch_inds: np.ndarray, env_indices: np.ndarray, horizon: int, env: VecNormalize | None = None
+        self, batch_inds: np.ndarray, env_indices: np.ndarray, k: int, env: VecNormalize | None = None
     ) -> SequenceSamples:
-        offsets = np.arange(horizon)  # [K]
+        offsets = np.arange(k)  # [K]
         indices = (batch_inds[:, None] + offsets[None, :]) % self.buffer_size  # [B, K]
         flat = indices * self.n_envs + env_indices[:, None]  # [B, K]: row of (slot, env) in the flattened storage
 
@@ -240,7 +243,7 @@ class SequenceReplayBuffer(ReplayBuffer):
 
         # Transition j belongs to the segment if no episode ended at transitions 0 .. j-1
         done_values = _take(self.dones, flat)  # [B, K], termination or truncation
-        if horizon == 1:
+        if k == 1:
             mask = before_head  # a segment's first transition always belongs to it
         else:
             ended_before = np.zeros(flat.shape, dtype=bool)
@@ -272,10 +275,9 @@ class SequenceReplayBuffer(ReplayBuffer):
         ``next_flat`` is where ``s_{i+1}`` lives (the next slot's observation with ``optimize_memory_usage``).
         """
         next_obs = self.observations if self.optimize_memory_usage else self.next_observations
-        return (
-            self.to_torch(self._normalize_obs(_take(self.observations, flat), env), copy=False),  # type: ignore[arg-type]
-            self.to_torch(self._normalize_obs(_take(next_obs, next_flat), env), copy=False),  # type: ignore[arg-type]
-        )
+        observations = cast(np.ndarray, self._normalize_obs(_take(self.observations, flat), env))
+        next_observations = cast(np.ndarray, self._normalize_obs(_take(next_obs, next_flat), env))
+        return self.to_torch(observations, copy=False), self.to_torch(next_observations, copy=False)
 
 
 def _take(storage: np.ndarray, flat: np.ndarray) -> np.ndarray:
@@ -347,6 +349,6 @@ class SequenceDictReplayBuffer(SequenceReplayBuffer, DictReplayBuffer):
             {key: _take(obs, next_flat) for key, obs in self.next_observations.items()}, env
         )
         return (
-            DictObs({key: self.to_torch(obs, copy=False) for key, obs in observations.items()}),  # type: ignore[union-attr]
-            DictObs({key: self.to_torch(obs, copy=False) for key, obs in next_observations.items()}),  # type: ignore[union-attr]
+            DictObs({key: self.to_torch(obs, copy=False) for key, obs in cast(dict, observations).items()}),
+            DictObs({key: self.to_torch(obs, copy=False) for key, obs in cast(dict, next_observations).items()}),
         )

@@ -157,11 +157,10 @@ def noise_gaussian(action_noise: ActionNoise, n_envs: int, action_dim: int) -> t
     """
     if isinstance(action_noise, VectorizedActionNoise):
         parts = [noise_gaussian(noise, 1, action_dim) for noise in action_noise.noises]
-        if any(part is None for part in parts):
+        known = [part for part in parts if part is not None]
+        if len(known) < len(parts):
             return None
-        means = np.concatenate([part[0] for part in parts])  # type: ignore[index]
-        stds = np.concatenate([part[1] for part in parts])  # type: ignore[index]
-        return means, stds
+        return np.concatenate([mean for mean, _ in known]), np.concatenate([std for _, std in known])
     if isinstance(action_noise, NormalActionNoise):
         mean, std = action_noise._mu, action_noise._sigma
     elif isinstance(action_noise, OrnsteinUhlenbeckActionNoise):

@@ -23,26 +23,30 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Iterator, Mapping
-from typing import ClassVar, NamedTuple, TypeVar
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import torch as th
+
+from sb3_t4.registry import Registry
 
 __all__ = [
     "DISAGREEMENTS",
     "OPERATORS",
     "T4",
+    "TRACE_ARGUMENTS",
     "NStep",
     "OneStep",
     "PengQLambda",
-    "RegistryView",
     "Retrace",
     "TraceOperator",
     "TraceResult",
     "Traces",
     "check_disagreement",
     "check_lambda",
+    "check_options",
     "disagreement_probability",
     "discount_horizon",
     "effective_lengths",
@@ -61,6 +65,15 @@ __all__ = [
     "trace_return",
     "valid_lengths",
 ]
+
+#: The trace arguments every multi-step algorithm adds to its SB3 backbone's, ``(name, default, annotation)``: the
+#: operator, ``K``, ``lambda`` and the operator's own options (their keys in RL Zoo's YAML and Optuna too).
+TRACE_ARGUMENTS = (
+    ("operator", "t4", "str | TraceOperator"),
+    ("cap_length", 5, "int"),
+    ("lambda_", 0.7, "float"),
+    ("operator_kwargs", None, "dict[str, Any] | None"),
+)
 
 #: Every input name an operator may read.
 INPUTS = frozenset({"rewards", "terminations", "mask", "next_values", "q_taken", "log_pi", "log_mu"})
@@ -122,8 +135,8 @@ def _backward(
     :param slope: ``[B, K]`` or a scalar
     :return: ``[B]``
     """
-    horizon = rewards.shape[1]
-    index = th.arange(horizon, device=rewards.device)
+    k = rewards.shape[1]
+    index = th.arange(k, device=rewards.device)
     continues = index[None, :] + 1 < lengths[:, None]  # [B, K]: X_i continues into G_{i+1}
     terminal = terminations > 0
     if offset is None:
@@ -176,8 +189,8 @@ def nstep_return_from_last(
     :param last_values: ``[B]`` ``V_{L-1}``, the value at ``s_L``
     :return: ``[B]``
     """
-    horizon = rewards.shape[1]
-    index = th.arange(horizon, device=rewards.device)
+    k = rewards.shape[1]
+    index = th.arange(k, device=rewards.device)
     alive = th.cumprod(1.0 - terminations, dim=1)  # prod_{j<=i} (1 - term_j)
     before = th.cat([th.ones_like(alive[:, :1]), alive[:, :-1]], dim=1)  # a_i = prod_{j<i} (1 - term_j)
     discount = th.pow(gamma, index.to(rewards.dtype))  # gamma^i
@@ -264,17 +277,12 @@ def disagreement_probability(log_pi: th.Tensor, log_mu: th.Tensor, mask: th.Tens
 
     :return: ``[B, K]`` in ``[0, 1]``, 0 at column 0 and past the valid length
     """
-    return _disagreement(log_pi, log_mu, _later_valid(mask), kind)
-
-
-def _disagreement(log_pi: th.Tensor, log_mu: th.Tensor, later: th.Tensor, kind: str) -> th.Tensor:
-    # disagreement_probability given the later-valid mask
     if kind == "paper":
         p = 1.0 - th.exp(th.clamp(th.minimum(log_mu, log_pi), max=0.0))
     else:
         check_disagreement(kind)
         p = 1.0 - th.exp(th.clamp(_log_ratio(log_pi, log_mu), max=0.0))
-    return th.where(later, p, 0.0)
+    return th.where(_later_valid(mask), p, 0.0)
 
 
 def discount_horizon(gamma: float) -> float:
@@ -294,18 +302,13 @@ def t4_traces(
     first ``j >= 1`` with ``A_j = 0`` (``L`` if none), ``K_hat = max(1, min(H, T, L))``
     and ``c_j = lambda`` for ``1 <= j < K_hat``, 0 from ``K_hat`` on.
 
-    :param p: ``[B, K]`` disagreement probabilities
+    :param p: ``[B, K]`` disagreement probabilities (0 at column 0 and past the valid length, as
+        :func:`disagreement_probability` returns them)
     :param uniform: ``[B, K]`` draws from ``U(0, 1)``
+    :param horizon: ``H`` (:func:`discount_horizon`)
     :return: traces ``[B, K]`` and ``K_hat`` ``[B]`` (int64)
     """
-    return _truncate(p, _later_valid(mask), uniform, lambda_, horizon)
-
-
-def _truncate(
-    p: th.Tensor, later: th.Tensor, uniform: th.Tensor, lambda_: float, horizon: float
-) -> tuple[th.Tensor, th.Tensor]:
-    # t4_traces given the later-valid mask
-    disagree = later & (uniform < p)
+    disagree = _later_valid(mask) & (uniform < p)
     # A_j = 0 past L, so the run of leading disagreements A_1, A_2, ... stops by L: T = 1 + its length <= L.
     running = th.cumprod(disagree[:, 1:], dim=1) > 0  # [B, K - 1]: j < T
     if not math.isinf(horizon) and horizon < p.shape[1]:
@@ -341,26 +344,45 @@ class TraceResult(NamedTuple):
     """What :meth:`TraceOperator.compute` returns; every tensor is detached from any graph."""
 
     targets: th.Tensor  # [B], or [B, N] when the values carry N quantiles (TraceOperator.complete)
-    lengths: th.Tensor  # [B] int64, effective length (docs/operators.md section 5)
-    traces: th.Tensor  # [B, K], c_j (0 at column 0 and past the valid length)
+    lengths: th.Tensor  # [B] int64, E, the effective length (docs/operators.md section 5)
+    coefs: th.Tensor  # [B, K], c_j (0 at column 0 and past the valid length), as Traces.coefs
     disagreement: th.Tensor | None  # [B, K] T4's p_j, None for the other operators
+
+    @property
+    def traces(self) -> th.Tensor:
+        """The trace coefficients under their 0.1.0 name (deprecated: :attr:`coefs`)."""
+        warnings.warn("TraceResult.traces is deprecated; use TraceResult.coefs", DeprecationWarning, stacklevel=2)
+        return self.coefs
 
 
 class TraceOperator(ABC):
     """
     Base class of the multi-step operators.
 
-    A subclass sets ``reads`` (the inputs it uses, a subset of :data:`INPUTS`),
-    ``bootstrap_all`` (False when ``next_values`` is read only at the last step of
-    the effective length) and implements :meth:`traces` and :meth:`returns`.
-    Operators of the Retrace family only need :meth:`traces`; the default
-    :meth:`returns` is :func:`trace_return`.
+    An operator is written as two methods, and nothing else of it runs in training:
 
-    What the rest of the package needs to know about an operator is declared here too, so that a
-    registered operator appears in RL Zoo, its Optuna sampler, the benchmark presets and the reports
-    without further edits: ``uses_lambda`` (whether ``lambda_`` changes its targets: the sampler tunes
-    it only then), ``label`` (its name in tables and plots) and ``order`` (its rank in reports and
-    presets, smaller first; ties by name).
+    - :meth:`traces` (abstract): the trace coefficients ``c_j`` of each segment, from the mask and the policy
+      densities it reads;
+    - :meth:`returns`: the targets given the traces; the default is the Retrace recursion :func:`trace_return`, so
+      operators of the Retrace family only write :meth:`traces`.
+
+    :meth:`compute` (traces, then the returns) and :meth:`complete` (the returns of traces already drawn) are the one
+    path that both the algorithms and direct callers take; a subclass may not override them.
+
+    The class attributes declare what the rest of the package needs to know, so that a registered operator works
+    in the algorithms, RL Zoo, its Optuna sampler, the benchmark presets and the reports without further edits:
+
+    - ``reads``: the inputs it uses (a subset of :data:`INPUTS`); the algorithms compute no other;
+    - ``bootstrap_all``: False when ``next_values`` is read at the last step of the effective length only;
+    - ``closed_form``: True when the target is a function of the rewards and of ``V`` at the last valid step only;
+      the operator then also implements :meth:`returns_from_last`, and the algorithms evaluate one value per segment;
+    - ``max_length``: the most transitions of a segment it reads (``None``: all); the algorithms sample no more;
+    - ``uses_lambda`` (whether ``lambda_`` changes its targets: the sampler tunes it only then), ``label`` (its name in
+      tables and plots) and ``order`` (its rank in reports and presets, smaller first; ties by name);
+    - its own options are the keyword arguments of its constructor beyond ``gamma`` and ``lambda_``, each with a
+      default (T4's ``disagreement``); the constructor validates them. The algorithms take them as
+      ``operator_kwargs``. ``option_choices`` gives, for an option the zoo's Optuna sampler should tune, the values
+      it chooses from.
 
     :param gamma: Discount factor, in [0, 1]
     :param lambda_: Trace decay, in [0, 1]
@@ -369,11 +391,34 @@ class TraceOperator(ABC):
     name: ClassVar[str] = ""
     reads: ClassVar[frozenset[str]] = INPUTS
     bootstrap_all: ClassVar[bool] = True
+    closed_form: ClassVar[bool] = False
     uses_lambda: ClassVar[bool] = True
     label: ClassVar[str] = ""
     order: ClassVar[int] = 100
-    #: the most transitions of a segment the operator reads (``None``: all of them); the algorithms sample no more
     max_length: ClassVar[int | None] = None
+    option_choices: ClassVar[Mapping[str, Sequence[Any]]] = {}
+
+    #: The methods that make the path training takes, fixed for every operator.
+    _FIXED = ("compute", "complete", "targets")
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        overridden = [name for name in cls._FIXED if name in cls.__dict__]
+        if overridden:
+            raise TypeError(
+                f"{cls.__name__} overrides {', '.join(overridden)}: the algorithms and direct callers share one path, "
+                "traces() then returns(); put the operator's logic in those two methods"
+            )
+        if "returns" in cls.__dict__ and "returns_from_last" not in cls.__dict__ and "closed_form" not in cls.__dict__:
+            cls.closed_form = False  # a subclass that changes the returns but not their closed form uses its returns()
+        if cls.closed_form and (cls.bootstrap_all or cls.reads & {"q_taken", "log_pi", "log_mu"}):
+            raise TypeError(
+                f"{cls.__name__}.closed_form needs bootstrap_all = False and no q_taken, log_pi or log_mu in reads"
+            )
+        options = operator_options(cls)  # None: the constructor takes any keyword
+        unknown = set(cls.option_choices) - (set(cls.option_choices) if options is None else options)
+        if unknown:
+            raise TypeError(f"{cls.__name__}.option_choices names {sorted(unknown)}, which its constructor does not take")
 
     def __init__(self, gamma: float, lambda_: float = 1.0) -> None:
         gamma = float(gamma)
@@ -410,11 +455,22 @@ class TraceOperator(ABC):
         mask: th.Tensor,
         next_values: th.Tensor,
         q_taken: th.Tensor | None,
-        traces: th.Tensor,
+        coefs: th.Tensor,
     ) -> th.Tensor:
-        """Targets ``[B]`` given the traces from :meth:`traces`."""
-        assert q_taken is not None, f"{type(self).__name__} needs q_taken"
-        return trace_return(rewards, terminations, mask, next_values, q_taken, traces, self.gamma)
+        """Targets ``[B]`` given the trace coefficients ``c`` ``[B, K]`` drawn by :meth:`traces`."""
+        (q_taken,) = self._require(q_taken=q_taken)
+        return trace_return(rewards, terminations, mask, next_values, q_taken, coefs, self.gamma)
+
+    def returns_from_last(
+        self, rewards: th.Tensor, terminations: th.Tensor, lengths: th.Tensor, last_values: th.Tensor
+    ) -> th.Tensor:
+        """
+        Targets ``[B]`` of a ``closed_form`` operator from ``V`` at the last valid step only.
+
+        :param lengths: ``[B]`` effective lengths ``E`` (:func:`effective_lengths` of the traces)
+        :param last_values: ``[B]`` ``V_{E-1}``
+        """
+        raise NotImplementedError(f"{type(self).__name__} is not closed_form")
 
     @th.no_grad()
     def compute(
@@ -430,7 +486,8 @@ class TraceOperator(ABC):
         generator: th.Generator | None = None,
     ) -> TraceResult:
         """
-        Targets, effective lengths, traces and (T4) disagreement probabilities.
+        Targets, effective lengths, traces and (T4) disagreement probabilities: :meth:`traces`, then
+        :meth:`complete`, as the algorithms call them.
 
         All inputs are ``[B, K]``; see docs/operators.md section 2 for their meaning.
         Inputs the operator does not read may be ``None`` or hold anything.
@@ -445,9 +502,10 @@ class TraceOperator(ABC):
         rewards: th.Tensor,
         terminations: th.Tensor,
         mask: th.Tensor,
-        next_values: th.Tensor,
+        next_values: th.Tensor | None = None,
         q_taken: th.Tensor | None = None,
         lengths: th.Tensor | None = None,
+        last_values: th.Tensor | None = None,
     ) -> TraceResult:
         """
         The :class:`TraceResult` of segments whose traces are already drawn (the second half of
@@ -458,17 +516,30 @@ class TraceOperator(ABC):
         all sharing the segment's rewards and traces, and ``targets`` is ``[B, N]``.
 
         :param lengths: ``effective_lengths(traces.coefs)`` when the caller has it already (it is computed otherwise)
+        :param last_values: for a ``closed_form`` operator, instead of ``next_values``: ``V_{E-1}`` alone, ``[B]`` (or
+            ``[B, N]``), the one value per segment it reads (what the algorithms evaluate)
         """
-        if next_values.dim() == 2:
+        if lengths is None:
+            lengths = effective_lengths(traces.coefs)
+        if last_values is not None and not self.closed_form:
+            raise ValueError(f"operator {self.name!r} is not closed_form: give next_values [B, K], not last_values")
+        if self.closed_form:
+            if last_values is None:
+                (values,) = self._require(next_values=next_values)
+                last_values = values[th.arange(rewards.shape[0], device=rewards.device), lengths - 1]
+            targets = _per_column(lambda v: self.returns_from_last(rewards, terminations, lengths, v), last_values)
+        elif next_values is None:
+            raise ValueError(f"operator {self.name!r} reads next_values, which was not given")
+        elif next_values.dim() == 2:
             targets = self.returns(rewards, terminations, mask, next_values, q_taken, traces.coefs)
         else:
-            batch, horizon, n = next_values.shape
+            batch, k, n = next_values.shape
 
             def per_column(x: th.Tensor) -> th.Tensor:  # [B, K] -> [B * N, K]
                 return x.repeat_interleave(n, dim=0)
 
             def columns_first(x: th.Tensor) -> th.Tensor:  # [B, K, N] -> [B * N, K]
-                return x.permute(0, 2, 1).reshape(batch * n, horizon)
+                return x.permute(0, 2, 1).reshape(batch * n, k)
 
             flat = self.returns(
                 per_column(rewards),
@@ -479,55 +550,35 @@ class TraceOperator(ABC):
                 per_column(traces.coefs),
             )
             targets = flat.reshape(batch, n)
-        if lengths is None:
-            lengths = effective_lengths(traces.coefs)
         return TraceResult(targets, lengths, traces.coefs, traces.disagreement)
 
-    def targets(
-        self, *args: th.Tensor | th.Generator | None, **kwargs: th.Tensor | th.Generator | None
-    ) -> tuple[th.Tensor, th.Tensor]:
+    def targets(self, *args: Any, **kwargs: Any) -> tuple[th.Tensor, th.Tensor]:
         """``(targets [B], lengths [B])`` of :meth:`compute`, which takes the same arguments."""
-        result = self.compute(*args, **kwargs)  # type: ignore[arg-type]
+        result = self.compute(*args, **kwargs)
         return result.targets, result.lengths
 
-    def _require(self, **tensors: th.Tensor | None) -> None:
+    def _require(self, **tensors: th.Tensor | None) -> tuple[th.Tensor, ...]:
+        """The given tensors, in order; ValueError naming those that are ``None``."""
         missing = [name for name, value in tensors.items() if value is None]
         if missing:
             raise ValueError(f"operator {self.name!r} reads {', '.join(missing)}, which was not given")
+        return tuple(value for value in tensors.values() if value is not None)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(gamma={self.gamma}, lambda_={self.lambda_})"
 
 
-OPERATORS: dict[str, type[TraceOperator]] = {}
-#: Functions called with the name of each operator registered from now on (the RL Zoo glue adds one, so that an
-#: operator registered after the zoo integration ran still gets its zoo algorithms).
-REGISTRATION_LISTENERS: list[Callable[[str], None]] = []
+def _per_column(returns: Callable[[th.Tensor], th.Tensor], last_values: th.Tensor) -> th.Tensor:
+    """``returns`` of ``[B]`` values applied to ``[B]``, or to each column of ``[B, N]`` (quantiles): ``[B(, N)]``."""
+    if last_values.dim() == 1:
+        return returns(last_values)
+    return th.stack([returns(last_values[:, k]) for k in range(last_values.shape[1])], dim=1)
+
+
+#: Operator name -> class (:func:`register_operator`); :meth:`~sb3_t4.registry.Registry.subscribe` is called back
+#: with the name of each operator registered from then on.
+OPERATORS: Registry[type[TraceOperator]] = Registry("operator")
 _OperatorT = TypeVar("_OperatorT", bound=type[TraceOperator])
-_V = TypeVar("_V")
-
-
-class RegistryView(Mapping[str, _V]):
-    """
-    A read-only mapping rebuilt from the operator registry on every access (``build()`` returns the table), so that
-    what is derived from the registered operators (RL Zoo's algorithms, the benchmark presets) follows it.
-    """
-
-    def __init__(self, build: Callable[[], dict[str, _V]], name: str) -> None:
-        self._build = build
-        self._name = name
-
-    def __getitem__(self, key: str) -> _V:
-        return self._build()[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._build())
-
-    def __len__(self) -> int:
-        return len(self._build())
-
-    def __repr__(self) -> str:
-        return f"{self._name}({sorted(self)})"
 
 
 def register_operator(name: str, *, overwrite: bool = False) -> Callable[[_OperatorT], _OperatorT]:
@@ -556,10 +607,8 @@ def register_operator(name: str, *, overwrite: bool = False) -> Callable[[_Opera
             raise ValueError(f"{cls.__name__}.reads has unknown inputs {sorted(unknown)}; allowed: {sorted(INPUTS)}")
         if name in OPERATORS and OPERATORS[name] is not cls and not overwrite:
             raise ValueError(f"an operator named {name!r} is already registered ({OPERATORS[name].__name__})")
-        OPERATORS[name] = cls
         cls.name = name
-        for listener in list(REGISTRATION_LISTENERS):
-            listener(name)
+        OPERATORS[name] = cls
         return cls
 
     return decorator
@@ -592,35 +641,48 @@ def operator_order(names: Iterable[str] | None = None) -> list[str]:
     return sorted(chosen, key=lambda name: (OPERATORS[name].order, name))
 
 
-def make_operator(
-    operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, *, strict: bool = True, **kwargs: object
-) -> TraceOperator:
+def check_options(operator: str | TraceOperator, options: Mapping[str, Any] | None) -> dict[str, Any]:
     """
-    Build an operator from its registered name (an instance is returned as is,
-    after checking that its ``gamma`` matches).
+    ``options`` as a dict, or ``ValueError`` when the operator does not take one of them (an operator instance takes
+    none: it is configured already); an option set to ``None`` that the operator does not take is dropped. The values
+    are the operator constructor's to validate.
+    """
+    # frozenset(): an instance takes none; None: a constructor with **kwargs takes any
+    accepted = frozenset() if isinstance(operator, TraceOperator) else operator_options(operator_class(operator))
+    chosen = {key: value for key, value in (options or {}).items() if value is not None or accepted is None or key in accepted}
+    if not chosen:
+        return chosen
+    if not all(isinstance(key, str) for key in chosen):
+        raise ValueError(f"operator_kwargs must have string keys, got {sorted(map(repr, chosen))}")
+    if isinstance(operator, TraceOperator):
+        raise ValueError(
+            f"operator_kwargs {sorted(chosen)} given with an operator instance ({operator!r}); configure the instance "
+            "itself, or pass the operator by name"
+        )
+    cls = operator_class(operator)
+    unknown = sorted(set(chosen) - accepted) if accepted is not None else []
+    if unknown:
+        takes = f"its options are {sorted(accepted)}" if accepted else "it has no options"
+        raise ValueError(f"operator {cls.name!r} does not take {', '.join(map(repr, unknown))} ({takes})")
+    return chosen
 
-    Keyword arguments that the operator's constructor does not take (such as
-    ``disagreement`` for operators other than T4) are an error when ``strict`` and
-    not ``None``; with ``strict=False`` they are dropped (an algorithm passes its
-    whole trace configuration to whichever operator it was given).
+
+def make_operator(operator: str | TraceOperator, gamma: float, lambda_: float = 1.0, **options: Any) -> TraceOperator:
+    """
+    Build an operator from its registered name and its own options (an instance is returned as is, after checking
+    that its ``gamma`` matches; it takes no options).
 
     :param operator: a name from :data:`OPERATORS` or a :class:`TraceOperator`
     :param gamma: discount factor (owned by the algorithm)
     :param lambda_: trace decay
+    :param options: the operator's own options (T4: ``disagreement``); one it does not take is a ``ValueError``
     """
-    cls = operator_class(operator)
+    options = check_options(operator, options)
     if isinstance(operator, TraceOperator):
         if not math.isclose(operator.gamma, float(gamma), rel_tol=0.0, abs_tol=1e-12):
             raise ValueError(f"the operator's gamma ({operator.gamma}) differs from the algorithm's gamma ({gamma})")
         return operator
-    accepted = operator_options(cls)
-    options = {}
-    for key, value in kwargs.items():
-        if accepted is None or key in accepted:
-            options[key] = value
-        elif strict and value is not None:
-            raise ValueError(f"operator {operator!r} does not take {key!r}")
-    return cls(gamma=gamma, lambda_=lambda_, **options)
+    return operator_class(operator)(gamma=gamma, lambda_=lambda_, **options)
 
 
 def _float_dtype(mask: th.Tensor) -> th.dtype:
@@ -646,7 +708,7 @@ class OneStep(TraceOperator):
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(th.zeros(mask.shape, dtype=_float_dtype(mask), device=mask.device))
 
-    def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
+    def returns(self, rewards, terminations, mask, next_values, q_taken, coefs) -> th.Tensor:
         return one_step_return(rewards, terminations, next_values, self.gamma)
 
 
@@ -656,6 +718,7 @@ class NStep(TraceOperator):
 
     reads = frozenset({"rewards", "terminations", "mask", "next_values"})
     bootstrap_all = False
+    closed_form = True
     uses_lambda = False
     label = "nstep"
     order = 10
@@ -663,8 +726,11 @@ class NStep(TraceOperator):
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(_later_valid(mask).to(_float_dtype(mask)))
 
-    def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
+    def returns(self, rewards, terminations, mask, next_values, q_taken, coefs) -> th.Tensor:
         return nstep_return(rewards, terminations, mask, next_values, self.gamma)
+
+    def returns_from_last(self, rewards, terminations, lengths, last_values) -> th.Tensor:
+        return nstep_return_from_last(rewards, terminations, lengths, last_values, self.gamma)
 
 
 @register_operator("pql")
@@ -678,7 +744,7 @@ class PengQLambda(TraceOperator):
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
         return Traces(_later_valid(mask).to(_float_dtype(mask)) * self.lambda_)
 
-    def returns(self, rewards, terminations, mask, next_values, q_taken, traces) -> th.Tensor:
+    def returns(self, rewards, terminations, mask, next_values, q_taken, coefs) -> th.Tensor:
         return peng_return(rewards, terminations, mask, next_values, self.gamma, self.lambda_)
 
 
@@ -690,8 +756,8 @@ class Retrace(TraceOperator):
     order = 30
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
-        self._require(log_pi=log_pi, log_mu=log_mu)
-        return Traces(retrace_traces(log_pi, log_mu, mask, self.lambda_))  # type: ignore[arg-type]
+        log_pi, log_mu = self._require(log_pi=log_pi, log_mu=log_mu)
+        return Traces(retrace_traces(log_pi, log_mu, mask, self.lambda_))
 
 
 @register_operator("t4")
@@ -709,21 +775,21 @@ class T4(TraceOperator):
 
     label = "T4"
     order = 40
+    option_choices = {"disagreement": DISAGREEMENTS}
 
     def __init__(self, gamma: float, lambda_: float = 1.0, disagreement: str = "paper") -> None:
         super().__init__(gamma, lambda_)
         self.disagreement = check_disagreement(disagreement)
-        self.horizon = discount_horizon(self.gamma)
+        self.horizon = discount_horizon(self.gamma)  # H
 
     def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None) -> Traces:
-        self._require(log_pi=log_pi, log_mu=log_mu)
-        later = _later_valid(mask)
-        p = _disagreement(log_pi, log_mu, later, self.disagreement)  # type: ignore[arg-type]
+        log_pi, log_mu = self._require(log_pi=log_pi, log_mu=log_mu)
+        p = disagreement_probability(log_pi, log_mu, mask, self.disagreement)
         if uniform is None:
             uniform = th.rand(p.shape, generator=generator, device=p.device, dtype=p.dtype)
         elif uniform.shape != p.shape:
             raise ValueError(f"uniform has shape {tuple(uniform.shape)}, expected {tuple(p.shape)}")
-        coefs, _ = _truncate(p, later, uniform, self.lambda_, self.horizon)
+        coefs, _ = t4_traces(p, mask, uniform, self.lambda_, self.horizon)
         return Traces(coefs, p)
 
     def __repr__(self) -> str:

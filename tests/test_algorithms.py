@@ -17,7 +17,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from sb3_t4 import OPERATORS, SACMultiStep, SequenceReplayBuffer, TD3MultiStep, make_operator
+from sb3_t4 import OPERATORS, DQNMultiStep, SACMultiStep, SequenceReplayBuffer, TD3MultiStep, make_operator
 from sb3_t4.operators import T4, NStep, later_valid
 
 ALGOS = (SACMultiStep, TD3MultiStep)
@@ -75,7 +75,7 @@ def test_logged_trace_statistics_are_the_means_over_the_train_call(algo):
     model._multistep_target = recording
     model.train(gradient_steps=3, batch_size=64)
     later = th.cat([later_valid(mask) for _, mask in seen])
-    traces = th.cat([result.traces for result, _ in seen])
+    traces = th.cat([result.coefs for result, _ in seen])
     p = th.cat([result.disagreement for result, _ in seen])
     lengths = th.cat([result.lengths for result, _ in seen]).double()
     values = model.logger.name_to_value
@@ -86,7 +86,7 @@ def test_logged_trace_statistics_are_the_means_over_the_train_call(algo):
 
 
 def test_t4_coupling_disagreement_and_logging():
-    model = tiny(SACMultiStep, operator="t4", disagreement="coupling")
+    model = tiny(SACMultiStep, operator="t4", operator_kwargs=dict(disagreement="coupling"))
     assert isinstance(model.trace_operator, T4) and model.trace_operator.disagreement == "coupling"
     model.learn(150)
     assert 0.0 <= model.logger.name_to_value["train/disagreement"] <= 1.0
@@ -231,7 +231,7 @@ def test_sac_nstep_target_equals_nstep_replay_buffer():
 
 def test_row_skipping_equals_operator_on_full_inputs():
     """TD3 with a zero smoothing clip is deterministic given T4's uniforms: compare with all rows evaluated."""
-    model = _filled(TD3MultiStep, operator="t4", target_noise_clip=0.0, disagreement="coupling")
+    model = _filled(TD3MultiStep, operator="t4", target_noise_clip=0.0, operator_kwargs=dict(disagreement="coupling"))
     data = model.replay_buffer.sample(128)
     th.manual_seed(11)
     result = model._multistep_target(data)
@@ -296,7 +296,7 @@ def test_sac_retrace_traces_equal_lambda_when_pi_equals_beta():
     data = model.replay_buffer.sample(64)
     result = model._multistep_target(data, th.tensor([0.1]))
     later = later_valid(data.mask)
-    th.testing.assert_close(result.traces[later], th.full_like(result.traces[later], 0.6), rtol=1e-3, atol=1e-3)
+    th.testing.assert_close(result.coefs[later], th.full_like(result.coefs[later], 0.6), rtol=1e-3, atol=1e-3)
 
 
 def test_td3_log_probs_gaussian_noise_with_atoms():
@@ -347,37 +347,41 @@ def test_action_selection_puts_the_policy_in_evaluation_mode_once(algo, monkeypa
     assert calls.count(False) == 1 + 20  # SB3's collect_rollouts sets it once per env step (train_freq=1), no more
 
 
-@pytest.mark.parametrize("algo", ALGOS)
-def test_closed_form_nstep_target_equals_the_general_path(algo, monkeypatch):
+@pytest.mark.parametrize("algo", [*ALGOS, DQNMultiStep])
+def test_closed_form_nstep_target_equals_the_general_path(algo):
     """
-    The n-step target of the algorithms (V at s_L only, the return in closed form) gives the targets, lengths and
-    traces of the general path (every row's V through put_rows and the operator's complete), with the same draws.
+    The n-step target of the algorithms (``closed_form``: V at s_L only, the return in closed form) gives the targets,
+    lengths and traces of the general path (every row's V through put_rows and the operator's complete), with the same
+    draws.
     """
-    model = tiny(algo, operator="nstep", learning_starts=0, gradient_steps=0, cap_length=4, gamma=0.9)
-    model.learn(400)  # Pendulum's 200-step episodes: segments cut by episode ends, so L varies
+    env = "CartPole-v1" if algo is DQNMultiStep else "Pendulum-v1"
+    model = tiny(algo, env=env, operator="nstep", learning_starts=0, gradient_steps=0, cap_length=4, gamma=0.9)
+    model.learn(400)  # Pendulum's 200-step episodes, CartPole's terminations: segments cut by episode ends, so L varies
     data = model.replay_buffer.sample(256, length=4)
     assert set((data.mask.sum(dim=1)).tolist()) > {4.0}  # some segments shorter than the cap
     data.terminations[:7, 0] = 1.0  # a termination inside a segment stops its return there
     data.terminations[:7, 1:] = 0.0
     ent_coef = th.tensor([0.2]) if algo is SACMultiStep else None
-    assert model._closed_form_nstep()
+    assert model.trace_operator.closed_form
+
+    class General(NStep):  # the same operator without its closed form
+        closed_form = False
+
     th.manual_seed(3)
     fast = model._multistep_target(data, ent_coef)
-    monkeypatch.setattr(model, "_closed_form_nstep", lambda: False)
+    model.trace_operator = General(gamma=0.9)
     th.manual_seed(3)
     general = model._multistep_target(data, ent_coef)
     th.testing.assert_close(fast.targets, general.targets, rtol=1e-5, atol=1e-5)
-    assert th.equal(fast.lengths, general.lengths) and th.equal(fast.traces, general.traces)
+    assert th.equal(fast.lengths, general.lengths) and th.equal(fast.coefs, general.coefs)
     assert fast.disagreement is None and general.disagreement is None
-    # a subclass of NStep keeps the general path (it may change the return)
-    monkeypatch.undo()
 
-    class Halved(NStep):
-        def returns(self, rewards, terminations, mask, next_values, q_taken, traces):
-            return 0.5 * super().returns(rewards, terminations, mask, next_values, q_taken, traces)
+    class Halved(NStep):  # a subclass that changes the returns keeps the general path
+        def returns(self, rewards, terminations, mask, next_values, q_taken, coefs):
+            return 0.5 * super().returns(rewards, terminations, mask, next_values, q_taken, coefs)
 
     model.trace_operator = Halved(gamma=0.9)
-    assert not model._closed_form_nstep()
+    assert not model.trace_operator.closed_form
     th.manual_seed(3)
     th.testing.assert_close(model._multistep_target(data, ent_coef).targets, 0.5 * general.targets, rtol=1e-5, atol=1e-5)
 
@@ -474,14 +478,19 @@ def test_vecnormalize_log_probs_use_the_normalised_observation():
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_save_load_round_trip_with_replay_buffer(algo, tmp_path):
-    model = tiny(algo, operator="t4", cap_length=3, lambda_=0.5, disagreement="coupling")
+    model = tiny(algo, operator="t4", cap_length=3, lambda_=0.5, operator_kwargs=dict(disagreement="coupling"))
     model.learn(150)
     model.save(tmp_path / "model")
     model.save_replay_buffer(tmp_path / "buffer")
     obs = np.array([[1.0, 0.0, 0.2]], dtype=np.float32)
 
     loaded = algo.load(tmp_path / "model", env=make_vec_env("Pendulum-v1", n_envs=1))
-    assert (loaded.cap_length, loaded.lambda_, loaded.disagreement, loaded.operator) == (3, 0.5, "coupling", "t4")
+    assert (loaded.cap_length, loaded.lambda_, loaded.operator_kwargs["disagreement"], loaded.operator) == (
+        3,
+        0.5,
+        "coupling",
+        "t4",
+    )
     assert isinstance(loaded.trace_operator, T4) and loaded.trace_operator.disagreement == "coupling"
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert loaded.replay_buffer.pos == 0  # saved without its buffer
@@ -569,7 +578,13 @@ class UnknownNoise(ActionNoise):
         (dict(lambda_=-0.1), r"lambda_ must be in \[0, 1\]"),
         (dict(cap_length=0), r"cap_length must be an integer >= 1"),
         (dict(cap_length=2_000), r"cap_length \(2000\) must be smaller than buffer_size"),
-        (dict(disagreement="kl"), r"Unknown disagreement 'kl'.*'paper', 'coupling'"),
+        (dict(operator_kwargs=dict(disagreement="kl")), r"Unknown disagreement 'kl'.*'paper', 'coupling'"),
+        (dict(operator="retrace", operator_kwargs=dict(disagreement="paper")), r"'retrace' does not take 'disagreement'"),
+        (dict(operator_kwargs=dict(proxy="tv")), r"'t4' does not take 'proxy' \(its options are \['disagreement'\]\)"),
+        (
+            dict(operator=make_operator("t4", gamma=0.99), operator_kwargs=dict(disagreement="coupling")),
+            r"operator_kwargs \['disagreement'\] given with an operator instance",
+        ),
         (dict(n_steps=3), r"n_steps=3.*operator='nstep'"),
         (dict(replay_buffer_kwargs=dict(segment_length=4)), r"segment_length.*differs from cap_length"),
         (dict(replay_buffer_class=ReplayBuffer), r"replay_buffer_class must be SequenceReplayBuffer"),
@@ -579,6 +594,19 @@ class UnknownNoise(ActionNoise):
 def test_bad_arguments_fail_at_construction(algo, kwargs, match):
     with pytest.raises(ValueError, match=match):
         tiny(algo, **kwargs)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_disagreement_argument_of_0_1_0_still_works_with_a_deprecation_warning(algo, tmp_path):
+    with pytest.warns(DeprecationWarning, match=r"operator_kwargs=dict\(disagreement=\.\.\.\)"):
+        model = tiny(algo, operator="t4", disagreement="coupling")
+    assert model.operator_kwargs == {"disagreement": "coupling"} and model.trace_operator.disagreement == "coupling"
+    model.save(tmp_path / "model")
+    assert type(model).load(tmp_path / "model").trace_operator.disagreement == "coupling"
+    with pytest.warns(DeprecationWarning):  # ignored by the operators without the option, as in 0.1.0
+        assert tiny(algo, operator="pql", disagreement="paper").operator_kwargs == {}
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="contradicts"):
+        tiny(algo, operator="t4", disagreement="paper", operator_kwargs=dict(disagreement="coupling"))
 
 
 def test_sac_refuses_what_has_no_behaviour_density():

@@ -43,8 +43,8 @@ class Stream:
     ``n_steps`` vectorised steps of ``n_envs`` environments; every value encodes ``(env, t)``.
 
     ``log_prob_modes[t]`` says how step ``t``'s log-probability reaches the buffer: ``"given"``
-    (``add(..., log_prob=...)``), ``"staged"`` (``stage_log_prob`` then ``add``) or ``"none"``
-    (omitted: the stored value must be NaN).
+    (``add(..., log_prob=...)``), ``"after"`` (``add``, then ``set_newest_log_prob``, as the algorithms store it) or
+    ``"none"`` (omitted: the stored value must be NaN).
     """
 
     def __init__(
@@ -54,7 +54,7 @@ class Stream:
         seed: int = 0,
         p_term: float = 0.12,
         p_trunc: float = 0.12,
-        log_prob_modes: tuple[str, ...] = ("given", "staged", "none"),
+        log_prob_modes: tuple[str, ...] = ("given", "after", "none"),
     ):
         rng = np.random.default_rng(seed)
         u = rng.random((n_steps, n_envs))
@@ -108,9 +108,9 @@ class Stream:
         mode = self.modes[t]
         if mode == "given":
             rb.add(obs, next_obs, action, reward, done, infos, log_prob=self.log_prob[t].copy())
-        elif mode == "staged":
-            rb.stage_log_prob(self.log_prob[t].copy())
+        elif mode == "after":
             rb.add(obs, next_obs, action, reward, done, infos)
+            rb.set_newest_log_prob(self.log_prob[t].copy())
         else:
             rb.add(obs, next_obs, action, reward, done, infos)
 
@@ -441,10 +441,10 @@ def test_log_probs_round_trip_exactly() -> None:
     n_envs, capacity = 3, 9
     written = 22
     stream = Stream(n_envs, written, seed=6)
-    assert (stream.modes[written - 3], stream.modes[written - 4]) == ("staged", "given")
+    assert (stream.modes[written - 3], stream.modes[written - 4]) == ("after", "given")
     stream.log_prob[written - 3, 1] = np.inf  # deterministic behaviour
     stream.log_prob[written - 4, 0] = np.float32(-1e-30)
-    assert {"given", "staged", "none"} <= set(stream.modes)
+    assert {"given", "after", "none"} <= set(stream.modes)
     assert np.isinf(stream.log_prob).any() and np.isnan(stream.log_prob).any()
     rb = make_buffer(n_envs * capacity, n_envs, segment_length=3)
     stream.fill(rb)
@@ -456,12 +456,12 @@ def test_log_probs_round_trip_exactly() -> None:
     check_samples(rb.sample(1500), stream, written, 3, capacity)
 
 
-def test_staged_log_prob_is_used_once() -> None:
+def test_newest_log_prob_is_written_to_the_newest_slot_only() -> None:
     rb = make_buffer(10, 2, segment_length=2)
-    stream = Stream(2, 3, seed=7, p_term=0.0, p_trunc=0.0, log_prob_modes=("staged", "none", "given"))
+    stream = Stream(2, 3, seed=7, p_term=0.0, p_trunc=0.0, log_prob_modes=("after", "none", "given"))
     stream.fill(rb)
     np.testing.assert_array_equal(rb.log_probs[0], stream.log_prob[0])
-    assert np.isnan(rb.log_probs[1]).all()  # the staged value of step 0 is not reused by step 1
+    assert np.isnan(rb.log_probs[1]).all()  # the value set after step 0 is not reused by step 1
     np.testing.assert_array_equal(rb.log_probs[2], stream.log_prob[2])
 
 
@@ -478,9 +478,8 @@ def test_log_prob_of_wrong_shape_raises() -> None:
         with pytest.raises(ValueError):
             rb.add(obs, obs, act, rew, done, infos, log_prob=bad)
         assert rb.pos == 0 and not rb.full
-    rb.stage_log_prob(np.zeros(n_envs + 1))
     with pytest.raises(ValueError):
-        rb.add(obs, obs, act, rew, done, infos)
+        rb.set_newest_log_prob(np.zeros(n_envs + 1))
     assert rb.pos == 0
     stream.fill(rb)  # the right shape still works
     assert rb.pos == 1

@@ -83,9 +83,9 @@ def add_dict_step(stream: Stream, rb: SequenceDictReplayBuffer, t: int) -> None:
     reward = np.array([Stream.reward(e, t) for e in range(n)], dtype=np.float32)
     done = stream.terminated[t] | stream.truncated[t]
     infos: list[dict[str, Any]] = [{"TimeLimit.truncated": bool(stream.truncated[t, e])} for e in range(n)]
-    if stream.modes[t] == "staged":
-        rb.stage_log_prob(stream.log_prob[t].copy())
+    if stream.modes[t] == "after":
         rb.add(obs, nxt, action, reward, done, infos)
+        rb.set_newest_log_prob(stream.log_prob[t].copy())
     elif stream.modes[t] == "given":
         rb.add(obs, nxt, action, reward, done, infos, log_prob=stream.log_prob[t].copy())
     else:

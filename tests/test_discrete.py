@@ -73,11 +73,11 @@ def test_dqn_retrace_cuts_at_non_greedy_actions():
         greedy = model.q_net_target(data.observations.reshape(-1, 4)).argmax(dim=1).reshape(64, -1)
     later = later_valid(data.mask)
     expected = th.where(later & (data.actions[..., 0] == greedy), 0.8, 0.0)
-    th.testing.assert_close(result.traces, expected.float())
+    th.testing.assert_close(result.coefs, expected.float())
 
 
 def test_qrdqn_quantiles_share_the_truncation_point():
-    model = tiny(QRDQNMultiStep, operator="t4", disagreement="coupling", learning_starts=10_000)
+    model = tiny(QRDQNMultiStep, operator="t4", operator_kwargs=dict(disagreement="coupling"), learning_starts=10_000)
     model.learn(300)
     data = model.replay_buffer.sample(32)
     th.manual_seed(3)

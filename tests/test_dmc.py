@@ -83,13 +83,22 @@ def test_sac_t4_through_the_zoo(tmp_path: Path):
     env = zoo_env()
     command = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac_t4", "--env", SWINGUP, "-n", "300", "--seed", "0"]
     command += ["-f", "logs", "--eval-freq", "200", "--eval-episodes", "1", "--n-eval-envs", "1", "--num-threads", "1"]
-    command += ["-params", "learning_starts:100", "policy_kwargs:dict(net_arch=[32])", "disagreement:'coupling'"]
+    command += [
+        "-params",
+        "learning_starts:100",
+        "policy_kwargs:dict(net_arch=[32])",
+        "operator_kwargs:dict(disagreement='coupling')",
+    ]
     result = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     run = tmp_path / "logs" / "sac_t4" / f"{SWINGUP}_1"
     with open(run / SWINGUP / "config.yml") as file:
         config = dict(yaml.unsafe_load(file))
-    assert (config["operator"], config["disagreement"], config["learning_starts"]) == ("t4", "coupling", 100)
+    assert (config["operator"], config["operator_kwargs"], config["learning_starts"]) == (
+        "t4",
+        {"disagreement": "coupling"},
+        100,
+    )
     evaluations = np.load(run / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [200] and evaluations["ep_lengths"][0, 0] == 1000
     assert (run / f"{SWINGUP}.zip").is_file()
@@ -115,7 +124,7 @@ def test_sparse_preset():
     assert [budget.env for budget in preset.envs] == [SWINGUP] and preset.seeds == (0, 1, 2)
     assert set(preset.t4) | set(preset.baselines) == {v.name for v in preset.variants}
     assert dict(preset.variant("sac_n5").params) == {"n_steps": "5"}
-    assert dict(preset.variant("sac_t4_coupling").params) == {"disagreement": "'coupling'"}
+    assert dict(preset.variant("sac_t4_coupling").params) == {"operator_kwargs": "dict(disagreement='coupling')"}
     assert 1.5 < presets.estimate_cost(preset)["core_hours"] < 2.5  # about an hour with 2 workers
 
 

@@ -396,7 +396,7 @@ def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
     assert dict(budget.params) == dict(presets.HOPPER_BUDGET.params)  # fused Adam for every variant, as on Hopper
     commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(walker) if spec.seed == 0}
     assert commands["sac_t4_coupling"][commands["sac_t4_coupling"].index("--algo") + 1] == "sac_t4"
-    assert "disagreement:'coupling'" in commands["sac_t4_coupling"] and "n_steps:5" in commands["sac_n5"]
+    assert "operator_kwargs:dict(disagreement='coupling')" in commands["sac_t4_coupling"] and "n_steps:5" in commands["sac_n5"]
     cost = presets.estimate_cost(walker)
     assert cost["runs"] == 25 and 6 < cost["core_hours"] < 11
 
@@ -405,13 +405,13 @@ def test_commands_and_baseline_yaml():
     quick = presets.get_preset("quick")
     specs = {(spec.variant.name, spec.env): spec for spec in plan(quick) if spec.seed == 1}
     coupling = specs[("sac_t4_coupling", "InvertedPendulum-v5")].command(Path("."))
-    assert coupling[coupling.index("--algo") + 1] == "sac_t4" and "disagreement:'coupling'" in coupling
+    assert coupling[coupling.index("--algo") + 1] == "sac_t4" and "operator_kwargs:dict(disagreement='coupling')" in coupling
     assert coupling[coupling.index("--seed") + 1] == "1" and coupling[coupling.index("-n") + 1] == "6000"
     sb3 = specs[("sac_n5", "Pendulum-v1")].command(Path("."))
     assert "-conf" in sb3 and "n_steps:5" in sb3 and sb3[sb3.index("--algo") + 1] == "sac"
     config = baseline_config("sac", "InvertedPendulum-v5")["InvertedPendulum-v5"]
     assert config["learning_starts"] == 1000 and config["batch_size"] == 100
-    assert not {"operator", "cap_length", "lambda_", "disagreement"} & set(config)
+    assert not {"operator", "cap_length", "lambda_", "operator_kwargs", "disagreement"} & set(config)
     assert baseline_config("sac", "Pendulum-v1") == {
         "Pendulum-v1": {"n_timesteps": 20000, "policy": "MlpPolicy", "learning_rate": 1e-3}
     }  # the zoo's sac.yml entry
@@ -475,7 +475,7 @@ def test_runner_end_to_end_with_resume(tmp_path):
     config = yaml.load(
         (t4_run / "zoo" / "sac_t4" / "Pendulum-v1_1" / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader
     )
-    assert config["disagreement"] == "paper" and config["learning_starts"] == 100
+    assert config["operator_kwargs"] == {"disagreement": "paper"} and config["learning_starts"] == 100
     done_before = (t4_run / DONE).stat().st_mtime
 
     second = benchmark("run", *tiny, cwd=tmp_path)

@@ -1,9 +1,10 @@
-"""The package layout: old module paths, models and buffers saved before the move, and one place per operator."""
+"""The package layout: old module paths, models and buffers saved by 0.1.0, and one place per operator."""
 
 from __future__ import annotations
 
 import importlib
-import warnings
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -11,6 +12,7 @@ import numpy as np
 import optuna
 import pytest
 import torch as th
+from conftest import zoo_env
 
 from sb3_t4 import DQNMultiStep, SACMultiStep, SequenceReplayBuffer
 from sb3_t4.operators import OPERATORS, TraceOperator, Traces, later_valid, register_operator
@@ -29,13 +31,13 @@ OLD_PATHS = {
 
 
 @pytest.mark.parametrize("old", sorted(OLD_PATHS))
-def test_old_module_paths_still_import_the_same_objects(old):
+def test_old_module_paths_are_gone_and_the_changelog_says_where_they_went(old):
     name, new = OLD_PATHS[old]
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        module = importlib.reload(importlib.import_module(old))
-    assert any(issubclass(w.category, DeprecationWarning) and new.split(".")[-1] in str(w.message) for w in caught)
-    assert getattr(module, name) is getattr(importlib.import_module(new), name)
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(old)
+    assert hasattr(importlib.import_module(new), name)
+    changelog = (Path(__file__).resolve().parent.parent / "CHANGELOG.md").read_text()
+    assert f"`{old}`" in changelog and f"`{new}`" in changelog
 
 
 @pytest.mark.parametrize(
@@ -113,3 +115,195 @@ def test_a_registered_operator_reaches_the_zoo_the_sampler_and_the_presets(tree_
     names = [variant.name for variant in quick.variants]
     assert names.index("sac_retrace") < names.index("sac_tree_backup") < names.index("sac_t4")
     assert quick.variant("sac_tree_backup").label == "SAC-TB" and "sac_tree_backup" in quick.baselines
+
+
+# An operator with an option of its own, in a module of its own: nothing else of the package is edited for it to
+# work from Python, from RL Zoo's YAML and from Optuna.
+SCALED_MODULE = '''
+import torch as th
+
+from sb3_t4.operators import TraceOperator, Traces, later_valid, register_operator
+
+
+@register_operator("scaled_trace")
+class ScaledTrace(TraceOperator):
+    """Peng-like traces lambda * scale, corrected as Retrace corrects (reads q_taken)."""
+
+    reads = frozenset({"rewards", "terminations", "mask", "next_values", "q_taken"})
+    option_choices = {"scale": (0.25, 0.5)}
+
+    def __init__(self, gamma, lambda_=1.0, scale=0.5):
+        super().__init__(gamma, lambda_)
+        if not 0.0 < scale <= 1.0:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        self.scale = float(scale)
+
+    def traces(self, mask, log_pi=None, log_mu=None, uniform=None, generator=None):
+        return Traces(later_valid(mask).float() * (self.lambda_ * self.scale))
+'''
+
+SCALED_YAML = """
+Pendulum-v1:
+  policy: MlpPolicy
+  n_timesteps: 300
+  learning_starts: 100
+  batch_size: 16
+  buffer_size: 1000
+  policy_kwargs: "dict(net_arch=[8])"
+  operator: scaled_trace
+  cap_length: 3
+  lambda_: 1.0
+  operator_kwargs: {scale: 0.25}
+"""
+
+# Registers the operator, then runs the zoo's own train() (the way zoo_scripts/train.py runs it)
+SCALED_TRAIN = """
+import sys
+
+import scaled_trace  # noqa: F401
+from rl_zoo3.train import train
+
+sys.argv = ["train.py", *sys.argv[1:]]
+train()
+"""
+
+
+@pytest.fixture
+def scaled_trace(tmp_path, monkeypatch):
+    (tmp_path / "scaled_trace.py").write_text(SCALED_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import sb3_t4.zoo
+
+    sb3_t4.zoo.register()
+    module = importlib.import_module("scaled_trace")
+    yield module.ScaledTrace
+    del OPERATORS["scaled_trace"]
+    sys.modules.pop("scaled_trace", None)
+    from rl_zoo3 import hyperparams_opt, utils
+
+    for table in (utils.ALGOS, hyperparams_opt.HYPERPARAMS_SAMPLER, hyperparams_opt.HYPERPARAMS_CONVERTER):
+        for backbone in ("sac", "td3", "dqn", "qrdqn"):
+            table.pop(f"{backbone}_scaled_trace", None)
+
+
+def test_an_operator_with_an_option_of_its_own_from_python_the_zoo_yaml_and_optuna(scaled_trace, tmp_path):
+    from rl_zoo3 import hyperparams_opt
+
+    # Python: the option through operator_kwargs, validated by the operator, kept on save and load
+    model = SACMultiStep(
+        "MlpPolicy",
+        "Pendulum-v1",
+        operator="scaled_trace",
+        lambda_=1.0,
+        operator_kwargs=dict(scale=0.25),
+        buffer_size=500,
+        learning_starts=40,
+        batch_size=16,
+        policy_kwargs=dict(net_arch=[8]),
+    )
+    model.learn(80)
+    assert model.trace_operator.scale == 0.25
+    assert model.logger.name_to_value["train/trace_coef"] == pytest.approx(0.25)
+    model.save(tmp_path / "scaled")
+    assert SACMultiStep.load(tmp_path / "scaled").trace_operator.scale == 0.25
+    with pytest.raises(ValueError, match=r"scale must be in \(0, 1\], got 2"):
+        SACMultiStep("MlpPolicy", "Pendulum-v1", operator="scaled_trace", operator_kwargs=dict(scale=2.0))
+    with pytest.raises(ValueError, match=r"'scaled_trace' does not take 'disagreement' \(its options are \['scale'\]\)"):
+        SACMultiStep("MlpPolicy", "Pendulum-v1", operator="scaled_trace", operator_kwargs=dict(disagreement="paper"))
+
+    # Optuna: the zoo's SAC space, the trace parameters and the option's choices; --trial-id's converter replays it
+    sampler = hyperparams_opt.HYPERPARAMS_SAMPLER["sac_scaled_trace"]
+    trial = optuna.create_study().ask()
+    params = sampler(trial, 1, 1, {"using_her_replay_buffer": False})
+    assert {"cap_length", "lambda_", "learning_rate"} <= set(params)
+    assert set(params["operator_kwargs"]) == {"scale"} and params["operator_kwargs"]["scale"] in (0.25, 0.5)
+    converted = hyperparams_opt.HYPERPARAMS_CONVERTER["sac_scaled_trace"](dict(trial.params))
+    assert converted["operator_kwargs"] == params["operator_kwargs"] and "scale" not in converted
+
+    # RL Zoo: the option in a YAML entry of the generated algorithm, the literal train() of the zoo
+    (tmp_path / "scaled.yml").write_text(SCALED_YAML)
+    (tmp_path / "train_scaled.py").write_text(SCALED_TRAIN)
+    command = "train_scaled.py --algo sac_scaled_trace --env Pendulum-v1 -conf scaled.yml --seed 0 -f logs --eval-freq -1"
+    result = subprocess.run(
+        [sys.executable, *command.split()], cwd=tmp_path, env=zoo_env(), capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    trained = SACMultiStep.load(tmp_path / "logs" / "sac_scaled_trace" / "Pendulum-v1_1" / "Pendulum-v1.zip")
+    assert type(trained.trace_operator).__name__ == "ScaledTrace" and trained.trace_operator.scale == 0.25
+    assert trained.operator_kwargs == {"scale": 0.25} and trained.cap_length == 3
+
+
+# ---------------------------------------------------------------------------------- the import graph
+
+PACKAGE = Path(__file__).resolve().parent.parent / "sb3_t4"
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _module_imports(path: Path) -> list[tuple[str, list[str]]]:
+    """``(module, names)`` of every ``sb3_t4`` import at module level (``if TYPE_CHECKING:`` blocks included)."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    found: list[tuple[str, list[str]]] = []
+    nodes = list(tree.body)
+    while nodes:
+        node = nodes.pop()
+        if isinstance(node, ast.If | ast.Try):
+            nodes.extend([*node.body, *getattr(node, "orelse", []), *getattr(node, "finalbody", [])])
+            for handler in getattr(node, "handlers", []):
+                nodes.extend(handler.body)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.startswith("sb3_t4"):
+            found.append((node.module, [alias.name for alias in node.names]))
+        elif isinstance(node, ast.Import):
+            found.extend((alias.name, []) for alias in node.names if alias.name.startswith("sb3_t4"))
+    return found
+
+
+def test_no_import_cycle_and_no_private_name_across_modules():
+    modules = {_module_name(path): path for path in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    private = []
+    for name, path in modules.items():
+        targets = set()
+        for module, names in _module_imports(path):
+            # ``from package import submodule`` imports the submodule; any other name comes from ``module`` itself
+            submodules = {f"{module}.{n}" for n in names if f"{module}.{n}" in modules}
+            if len(submodules) < len(names) or not names:
+                submodules.add(module)
+            targets |= {target for target in submodules if target in modules and target != name}
+            private += [f"{name}: from {module} import {n}" for n in names if n.startswith("_") and not n.startswith("__")]
+        graph[name] = targets
+    assert not private
+    # a package importing its own submodules (its __init__) is not a cycle; any other path back to a module is
+    cycles = []
+    for start in graph:
+        stack = [(start, [start])]
+        while stack:
+            node, path = stack.pop()
+            for target in graph[node]:
+                if target == start and not all(start.startswith(f"{p}.") or p == start for p in path):
+                    cycles.append(" -> ".join([*path, start]))
+                elif target not in path and not start.startswith(f"{target}."):
+                    stack.append((target, [*path, target]))
+    assert not cycles, cycles[:5]
+
+
+def test_the_tabular_lab_loads_no_algorithm_and_no_stable_baselines3():
+    code = (
+        "import sys, sb3_t4.tabular; "
+        "print(sorted(m for m in sys.modules if m.startswith(('sb3_t4.algorithms', 'stable_baselines3', 'rl_zoo3'))))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout.strip() == "[]"
+
+
+def test_the_package_exports_each_name_from_its_home():
+    import sb3_t4
+
+    assert set(sb3_t4.__all__) == set(sb3_t4._HOMES) | {"__version__"}
+    for name, home in sb3_t4._HOMES.items():
+        assert getattr(sb3_t4, name) is getattr(importlib.import_module(home), name)

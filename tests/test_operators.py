@@ -16,10 +16,12 @@ import torch as th
 from sb3_t4.operators import (
     OPERATORS,
     T4,
+    NStep,
     Retrace,
     TraceOperator,
     Traces,
     discount_horizon,
+    effective_lengths,
     later_valid,
     make_operator,
     nstep_return,
@@ -295,7 +297,7 @@ def assert_matches_reference(name, kind, gamma, lam, batch, rtol, atol):
     assert result.targets.shape == (batch["rewards"].shape[0],)
     th.testing.assert_close(result.targets, th.tensor(ref_targets, dtype=dtype), rtol=rtol, atol=atol)
     assert result.lengths.tolist() == ref_lengths
-    th.testing.assert_close(result.traces, th.tensor(ref_traces, dtype=result.traces.dtype), rtol=rtol, atol=atol)
+    th.testing.assert_close(result.coefs, th.tensor(ref_traces, dtype=result.coefs.dtype), rtol=rtol, atol=atol)
     if name == "t4":
         assert result.disagreement is not None
         th.testing.assert_close(
@@ -345,7 +347,7 @@ def test_float64_inputs(name, kind):
     assert result.targets.dtype == th.float64
     assert result.lengths.dtype == th.int64
     if name in ("retrace", "t4"):
-        assert result.traces.dtype == th.float64
+        assert result.coefs.dtype == th.float64
     if name == "t4":
         assert result.disagreement.dtype == th.float64
 
@@ -374,7 +376,7 @@ def test_masked_entries_never_change_a_result(name, kind, garbage):
     dirty = run_operator(op, blind(dirty_batch, name))
     th.testing.assert_close(dirty.targets, clean.targets, rtol=0.0, atol=0.0)
     assert th.equal(dirty.lengths, clean.lengths)
-    th.testing.assert_close(dirty.traces, clean.traces, rtol=0.0, atol=0.0)
+    th.testing.assert_close(dirty.coefs, clean.coefs, rtol=0.0, atol=0.0)
     ref_targets, ref_lengths, _, _ = ref_batch(name, 0.9, 0.8, blind(dirty_batch, name), kind or "paper")
     th.testing.assert_close(dirty.targets, th.tensor(ref_targets), rtol=1e-5, atol=1e-4)
     assert dirty.lengths.tolist() == ref_lengths
@@ -399,7 +401,7 @@ def test_outputs_are_detached():
     inputs["next_values"] = inputs["next_values"].clone().requires_grad_(True)
     result = run_operator(make_operator("retrace", 0.9, 1.0), inputs)
     assert not result.targets.requires_grad
-    assert not result.traces.requires_grad
+    assert not result.coefs.requires_grad
 
 
 # --------------------------------------------------------------------------------------
@@ -516,13 +518,13 @@ def test_retrace_closed_form_handmade():
     log_pi = log_mu + segment([[NAN, math.log(0.5), math.log(3.0)]])
     result = make_operator("retrace", 0.5, 1.0).compute(**seg, log_pi=log_pi, log_mu=log_mu)
     assert result.targets.item() == pytest.approx(2.875, rel=1e-6)
-    assert result.traces[0].tolist() == pytest.approx([0.0, 0.5, 1.0], rel=1e-6)
+    assert result.coefs[0].tolist() == pytest.approx([0.0, 0.5, 1.0], rel=1e-6)
     assert result.lengths.tolist() == [3]
     # Done at i = 1 (L = 2): 2 + 0.25 * (1 - 1) = 2.0; with lambda = 0.8: c_1 = 0.4.
     seg = handmade(3, 2, True, [2.0, 4.0, 8.0], q=[0.0, 3.0, 2.0])
     result = make_operator("retrace", 0.5, 0.8).compute(**seg, log_pi=log_pi, log_mu=log_mu)
     assert result.targets.item() == pytest.approx(2.0 + 0.5 * 0.4 * (1.0 - 3.0), rel=1e-6)
-    assert result.traces[0].tolist() == pytest.approx([0.0, 0.4, 0.0], rel=1e-6)
+    assert result.coefs[0].tolist() == pytest.approx([0.0, 0.4, 0.0], rel=1e-6)
 
 
 @pytest.mark.parametrize(("name", "kind"), OPERATOR_VARIANTS[1:], ids=VARIANT_IDS[1:])
@@ -590,7 +592,7 @@ def test_t4_handmade_truncation(kind, gamma, length, p, u, k_hat):
     result = make_operator("t4", gamma, lam, disagreement=kind).compute(**seg)
     assert result.lengths.tolist() == [k_hat]
     expected_traces = [lam if 1 <= j < k_hat else 0.0 for j in range(5)]
-    assert result.traces[0].tolist() == pytest.approx(expected_traces, abs=1e-7)
+    assert result.coefs[0].tolist() == pytest.approx(expected_traces, abs=1e-7)
     expected_p = [p[j] if 1 <= j < length else 0.0 for j in range(5)]
     assert result.disagreement[0].tolist() == pytest.approx(expected_p, abs=1e-6)
     rows = {k: v[0].tolist() for k, v in seg.items()}
@@ -673,7 +675,7 @@ def test_t4_p_zero_gives_one(kind, log_pi, log_mu):
     )
     assert result.lengths.tolist() == [1] * batch_size
     assert th.all(result.disagreement == 0.0)
-    assert th.all(result.traces == 0.0)
+    assert th.all(result.coefs == 0.0)
     th.testing.assert_close(result.targets, th.full((batch_size,), 2.0))  # 1 + 1 * V_0
 
 
@@ -703,7 +705,7 @@ def test_lambda_zero(name, kind, gamma):
     else:
         th.testing.assert_close(result.targets, th.tensor(one_step), rtol=1e-6, atol=1e-6)
         assert result.lengths.tolist() == [1] * 24
-        assert th.all(result.traces == 0.0)
+        assert th.all(result.coefs == 0.0)
 
 
 # --------------------------------------------------------------------------------------
@@ -752,9 +754,9 @@ def test_infinities_retrace(lam):
     batch = infinity_batch()
     result = make_operator("retrace", 0.9, lam).compute(**batch)
     expected = th.tensor([lam * case[2] for case in INFINITY_CASES])
-    th.testing.assert_close(result.traces[:, 1], expected, rtol=1e-6, atol=1e-7)
+    th.testing.assert_close(result.coefs[:, 1], expected, rtol=1e-6, atol=1e-7)
     assert result.lengths.tolist() == [4 if case[2] > 0 else 1 for case in INFINITY_CASES]
-    for tensor in result.targets, result.traces:
+    for tensor in result.targets, result.coefs:
         assert th.isfinite(tensor).all()
     # (Lengths are checked against the hand values above: exp(-400) is 0 in float32, not in Python floats.)
     ref_targets, _, _, _ = ref_batch("retrace", 0.9, lam, batch)
@@ -769,7 +771,7 @@ def test_infinities_t4(kind, column):
     result = make_operator("t4", 0.9, 1.0, disagreement=kind).compute(**batch)
     expected = th.tensor([case[column] for case in INFINITY_CASES])
     th.testing.assert_close(result.disagreement[:, 1], expected, rtol=1e-6, atol=1e-6)
-    for tensor in result.targets, result.traces, result.disagreement:
+    for tensor in result.targets, result.coefs, result.disagreement:
         assert th.isfinite(tensor).all()
     ref_targets, ref_lengths, _, _ = ref_batch("t4", 0.9, 1.0, batch, kind)
     th.testing.assert_close(result.targets, th.tensor(ref_targets), rtol=1e-5, atol=1e-5)
@@ -957,7 +959,7 @@ def test_t4_generator_draws():
     other = op.compute(**inputs, generator=th.Generator().manual_seed(4))
     assert th.equal(first.targets, again.targets)
     assert th.equal(first.lengths, again.lengths)
-    assert th.equal(first.traces, again.traces)
+    assert th.equal(first.coefs, again.coefs)
     assert not th.equal(first.lengths, other.lengths)
     # A_j ~ Bernoulli(0.5): P(K_hat >= 2) = 0.5, P(K_hat >= 3) = 0.25, P(K_hat = 6) = 1/32.
     lengths = first.lengths.double()
@@ -977,3 +979,52 @@ def test_t4_uniform_wrong_shape(shape):
     inputs = _half_inputs(4, 6)
     with pytest.raises(ValueError):
         make_operator("t4", 0.9).compute(**inputs, uniform=th.rand(shape))
+
+
+def test_the_path_training_takes_cannot_be_overridden():
+    for method in ("compute", "complete", "targets"):
+        with pytest.raises(TypeError, match=f"overrides {method}: .* traces\\(\\) then returns\\(\\)"):
+            type("Sneaky", (TraceOperator,), {method: lambda self, *a, **k: None, "traces": _HalfTrace.traces})
+
+
+def test_closed_form_and_option_choices_are_checked_at_definition():
+    with pytest.raises(TypeError, match="closed_form needs bootstrap_all = False and no q_taken"):
+        type("Wrong", (NStep,), {"reads": frozenset({"rewards", "terminations", "mask", "next_values", "q_taken"})})
+    with pytest.raises(TypeError, match=r"option_choices names \['scale'\], which its constructor does not take"):
+        type("Wrong", (_HalfTrace,), {"option_choices": {"scale": (1, 2)}})
+    # overriding returns() alone gives up the closed form; overriding both keeps it
+    assert not type("Halved", (NStep,), {"returns": NStep.returns}).closed_form
+    assert type("Both", (NStep,), {"returns": NStep.returns, "returns_from_last": NStep.returns_from_last}).closed_form
+
+
+def test_closed_form_complete_equals_the_recursion_with_quantiles():
+    """``complete`` of a closed-form operator from ``last_values`` [B, N] equals the general recursion per quantile."""
+    gen = th.Generator().manual_seed(0)
+    batch, k, n = 64, 5, 3
+    mask = (th.arange(k)[None, :] < th.randint(1, k + 1, (batch, 1), generator=gen)).float()
+    rewards, values = th.randn(batch, k, generator=gen), th.randn(batch, k, n, generator=gen)
+    terminations = th.zeros(batch, k)
+    terminations[:8, 0] = 1.0
+    op = make_operator("nstep", 0.9)
+    traces = op.traces(mask > 0)
+    lengths = effective_lengths(traces.coefs)
+    last = values[th.arange(batch), lengths - 1]  # [B, N]
+    fast = op.complete(traces, rewards, terminations, mask, lengths=lengths, last_values=last)
+    picked = op.complete(traces, rewards, terminations, mask, values)
+    for q in range(n):
+        general = nstep_return(rewards, terminations, mask, values[:, :, q], 0.9)
+        th.testing.assert_close(fast.targets[:, q], general, rtol=1e-6, atol=1e-6)
+    th.testing.assert_close(picked.targets, fast.targets)
+    with pytest.raises(ValueError, match="is not closed_form"):
+        make_operator("pql", 0.9).complete(traces, rewards, terminations, mask, last_values=last)
+
+
+def test_registry_calls_its_subscribers_once_per_registration(registry):
+    seen = []
+    OPERATORS.subscribe(seen.append)
+    OPERATORS.subscribe(seen.append)  # once per callback
+    try:
+        register_operator("test_half_trace")(_HalfTrace)
+        assert seen == ["test_half_trace"]
+    finally:
+        OPERATORS.unsubscribe(seen.append)

@@ -38,7 +38,7 @@ CONTINUOUS = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.bac
 DISCRETE = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone in ("dqn", "qrdqn"))
 ATARI = ("PongNoFrameskip-v4", "BreakoutNoFrameskip-v4")
 CLASSIC_CONTROL = ("CartPole-v1", "LunarLander-v3", "MountainCar-v0", "Acrobot-v1")
-TRACE_KEYS = ("operator", "cap_length", "lambda_", "disagreement")
+TRACE_KEYS = ("operator", "cap_length", "lambda_", "operator_kwargs")
 
 
 def python(*args: str, cwd: Path, check: bool = True, **extra_env: str) -> subprocess.CompletedProcess:
@@ -84,7 +84,7 @@ def trace_params(algo: str) -> dict[str, object]:
     if operator != "nstep":
         params["lambda_"] = 0.5
     if operator == "t4":
-        params["disagreement"] = "coupling"
+        params["operator_kwargs"] = {"disagreement": "coupling"}
     return params
 
 
@@ -210,8 +210,10 @@ def test_packaged_yaml_has_the_papers_values(algo):
         assert isinstance(config[env_id]["buffer_size"], int)
     for env_id in MUJOCO + OTHER_ENVS:
         assert config[env_id]["operator"] == zoo_algo.operator
-        assert ("disagreement" in config[env_id]) == (zoo_algo.operator == "t4")
+        assert "operator_kwargs" not in config[env_id]  # T4 with its default proxy; another operator: -params operator
         assert "n_timesteps" in config[env_id] and config[env_id]["policy"] == "MlpPolicy"
+    if zoo_algo.operator == "t4":  # T4's own option is shown where it would be set
+        assert "# operator_kwargs: {disagreement: 'coupling'}" in text
 
 
 @pytest.mark.parametrize("algo", DISCRETE)
@@ -230,7 +232,7 @@ def test_discrete_yaml_is_the_zoos_plus_the_trace_parameters(algo):
             continue
         assert entry["cap_length"] == 5
         assert entry["lambda_"] == (1.0 if env_id in ("atari", *ATARI) else 0.7), env_id  # Atari: the paper's D.2
-        assert entry.get("disagreement") == ("paper" if zoo_algo.operator == "t4" else None)
+        assert "operator_kwargs" not in entry
     for env_id in ("atari", *ATARI):
         assert config[env_id]["policy"] == "CnnPolicy" and config[env_id]["frame_stack"] == 4
         assert config[env_id]["env_wrapper"] == ["stable_baselines3.common.atari_wrappers.AtariWrapper"]
@@ -288,9 +290,11 @@ def test_sampler_extends_the_zoos_and_the_converter_replays_it(algo):
         backbone_trial, 1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}}
     )
     expected = {"cap_length"} | ({"lambda_"} if zoo_algo.operator != "nstep" else set())
-    expected |= {"disagreement"} if zoo_algo.operator == "t4" else set()
-    assert set(sampled) == set(backbone) | expected
-    assert set(trial.params) == set(backbone_trial.params) | expected
+    t4 = zoo_algo.operator == "t4"  # T4's proxy: a categorical stored as "disagreement", passed in operator_kwargs
+    assert set(sampled) == set(backbone) | expected | ({"operator_kwargs"} if t4 else set())
+    assert set(trial.params) == set(backbone_trial.params) | expected | ({"disagreement"} if t4 else set())
+    if t4:
+        assert sampled["operator_kwargs"] == {"disagreement": trial.params["disagreement"]}
     assert 2 <= sampled["cap_length"] <= 10 and 0.0 <= sampled.get("lambda_", 0.5) <= 1.0
 
     converted = HYPERPARAMS_CONVERTER[algo](trial.params)  # what --trial-id applies
@@ -387,7 +391,8 @@ def test_literal_walker2d_train_with_the_usual_flags_then_enjoy(tmp_path):
     assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
     config = saved_config(run, "Walker2d-v5")
     assert config["batch_size"] == 100 and config["ent_coef"] == "auto_0.2" and config["learning_starts"] == 100
-    check_model(run / "Walker2d-v5.zip", "sac_t4", "t4", {"cap_length": 5, "lambda_": 0.7, "disagreement": "paper"})
+    model = check_model(run / "Walker2d-v5.zip", "sac_t4", "t4", {"cap_length": 5, "lambda_": 0.7, "operator_kwargs": {}})
+    assert model.trace_operator.disagreement == "paper"
 
     enjoyed = python(*"-m rl_zoo3.enjoy --algo sac_t4 --env Walker2d-v5 -f logs/ --no-render".split(), cwd=tmp_path)
     assert f"Loading {Path('logs') / 'sac_t4' / 'Walker2d-v5_1' / 'Walker2d-v5.zip'}" in enjoyed.stdout
@@ -455,8 +460,9 @@ def test_two_workers_share_one_study_and_trial_id_replays_a_trial(tmp_path):
     python(*command.split(), cwd=tmp_path)
     run = run_dir(tmp_path / "logs_trial", "td3_t4", "Pendulum-v1")
     config = saved_config(run, "Pendulum-v1")
-    for key in ("lambda_", "cap_length", "disagreement"):
+    for key in ("lambda_", "cap_length"):
         assert config[key] == trials[1].params[key], key
+    assert config["operator_kwargs"] == {"disagreement": trials[1].params["disagreement"]}
     check_model(run / "Pendulum-v1.zip", "td3_t4", "t4", {key: trials[1].params[key] for key in ("lambda_", "cap_length")})
 
 

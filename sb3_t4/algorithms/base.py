@@ -1,6 +1,7 @@
 """
-What every multi-step backbone shares, whatever its action space: the operator set-up, staging ``log beta`` of each
-executed action for the buffer, choosing the rows the operator reads, the trace statistics and persistence.
+What every multi-step backbone shares, whatever its action space: the trace arguments and the operator, ``log beta`` of
+each executed action for the buffer, the one path of the targets (in the row dialect of :mod:`sb3_t4.algorithms.rows`),
+the trace statistics and persistence.
 
 The continuous-action part (Box densities, the stacked twin-critic pass) is :mod:`sb3_t4.algorithms.continuous`,
 the discrete one (epsilon-greedy densities, greedy targets) :mod:`sb3_t4.algorithms.discrete`.
@@ -12,8 +13,9 @@ import copy
 import inspect
 import pathlib
 import random
+import warnings
 from abc import abstractmethod
-from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch as th
@@ -24,18 +26,11 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_t4.buffers import DictObs, Observations, SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
-from sb3_t4.operators import (
-    TraceOperator,
-    TraceResult,
-    check_disagreement,
-    check_lambda,
-    effective_lengths,
-    make_operator,
-    operator_class,
-)
+from sb3_t4.algorithms.rows import SegmentRows, TargetBatch, TargetPlan, TargetPolicy, plan_rows, put_rows
+from sb3_t4.buffers import SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
+from sb3_t4.operators import TRACE_ARGUMENTS, TraceOperator, TraceResult, make_operator, operator_class, operator_options
 
-__all__ = ["MultiStepMixin", "fused_adam_supported", "random_state", "scatter_rows", "set_random_state", "successor_to_step"]
+__all__ = ["MultiStepMixin", "fused_adam_supported", "random_state", "set_random_state"]
 
 _Self = TypeVar("_Self", bound="MultiStepMixin")
 
@@ -53,84 +48,28 @@ class MultiStepMixin(_Host):
     The multi-step part of :class:`~sb3_t4.SACMultiStep`, :class:`~sb3_t4.TD3MultiStep`,
     :class:`~sb3_t4.DQNMultiStep` and :class:`~sb3_t4.QRDQNMultiStep`, placed before the SB3 algorithm in the bases.
 
-    - builds the trace operator with the algorithm's own ``gamma``;
-    - stages ``log beta(a | s)`` of every executed action, stored in the buffer beside it;
-    - picks the rows of a segment the operator will read;
+    - builds the trace operator with the algorithm's own ``gamma`` and the operator's own options
+      (``operator_kwargs``);
+    - records ``log beta(a | s)`` of every executed action beside it in the buffer;
+    - computes the target of each segment by one path (:meth:`_multistep_target`), whose networks the backbone
+      evaluates (:meth:`_target_policy`, :meth:`_target_values`);
     - logs ``train/trace_length``, ``train/trace_coef`` and, for T4, ``train/disagreement``.
 
-    A backbone implements :meth:`_sample_with_log_prob` (through the continuous or discrete mixin) and
-    :meth:`_multistep_target`.
+    A backbone implements :meth:`_sample_with_log_prob` (through the continuous or discrete mixin),
+    :meth:`_target_policy` and :meth:`_target_values`.
     """
 
     operator: str | TraceOperator
     cap_length: int
     lambda_: float
-    disagreement: str
+    operator_kwargs: dict[str, Any]
     trace_operator: TraceOperator
     replay_buffer: SequenceReplayBuffer | None
+    _last_log_prob: np.ndarray | None = None
     #: default ``tb_log_name`` of :meth:`learn`
     _default_tb_log_name: ClassVar[str] = "MultiStep"
     #: the SB3 algorithm the class extends (set for every concrete subclass)
     _backbone: ClassVar[type]
-
-    def _init_multistep(
-        self,
-        operator: str | TraceOperator,
-        cap_length: int,
-        lambda_: float,
-        disagreement: str,
-        gamma: float,
-        buffer_size: int,
-        n_steps: int,
-        replay_buffer_class: type[ReplayBuffer] | None,
-        replay_buffer_kwargs: dict[str, Any] | None,
-    ) -> tuple[type[ReplayBuffer], dict[str, Any]]:
-        """
-        Validate and keep the multi-step arguments shared by every backbone (called before the
-        backbone's ``__init__``).
-
-        :return: the replay buffer class and kwargs to hand to SB3 (``segment_length`` set to ``cap_length``)
-        """
-        operator_class(operator)
-        if not isinstance(cap_length, (int, np.integer)) or isinstance(cap_length, bool) or cap_length < 1:
-            raise ValueError(f"cap_length must be an integer >= 1, got {cap_length!r}")
-        if cap_length >= buffer_size:
-            raise ValueError(f"cap_length ({cap_length}) must be smaller than buffer_size ({buffer_size})")
-        check_lambda(lambda_)
-        check_disagreement(disagreement)
-        if isinstance(operator, TraceOperator):
-            make_operator(operator, gamma)  # gamma check
-        if n_steps != 1:
-            raise ValueError(
-                f"n_steps={n_steps}: SB3's own n-step returns cannot be combined with a trace operator; "
-                f"use operator='nstep' with cap_length={n_steps} instead"
-            )
-        if replay_buffer_class is None:
-            replay_buffer_class = SequenceReplayBuffer  # SequenceDictReplayBuffer for Dict spaces, see _setup_model
-        elif isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, HerReplayBuffer):
-            raise ValueError(
-                "HerReplayBuffer is not supported: its goal relabelling rewrites the goal of single transitions, while "
-                "the trace operators read segments of stored episodes and their behaviour log-probabilities under the "
-                "goal they were collected with; leave replay_buffer_class unset (Dict observation spaces then get a "
-                "SequenceDictReplayBuffer, without relabelling)"
-            )
-        elif not (isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, SequenceReplayBuffer)):
-            raise ValueError(
-                "replay_buffer_class must be SequenceReplayBuffer, SequenceDictReplayBuffer or a subclass, "
-                f"got {replay_buffer_class!r}"
-            )
-        kwargs = dict(replay_buffer_kwargs or {})
-        if kwargs.get("segment_length", cap_length) != cap_length:
-            raise ValueError(
-                f"replay_buffer_kwargs['segment_length'] ({kwargs['segment_length']}) differs from cap_length ({cap_length}); "
-                "the algorithm owns the segment length: set cap_length only"
-            )
-        kwargs["segment_length"] = cap_length
-        self.operator = operator
-        self.cap_length = int(cap_length)
-        self.lambda_ = float(lambda_)
-        self.disagreement = disagreement
-        return replay_buffer_class, kwargs
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -150,57 +89,89 @@ class MultiStepMixin(_Host):
         operator: str | TraceOperator = "t4",
         cap_length: int = 5,
         lambda_: float = 0.7,
-        disagreement: str = "paper",
+        operator_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
         """
         The SB3 backbone's arguments, unchanged and under the same names (so that RL Zoo YAML and Optuna keys pass
         straight through), plus the trace arguments, keyword only (see the class docstring).
         """
-        arguments = self._backbone_arguments(self._backbone, (policy, env, *args), kwargs)
+        operator_kwargs = _with_deprecated_disagreement(operator, operator_kwargs, kwargs)
+        bound = inspect.signature(self._backbone.__init__).bind(self, policy, env, *args, **kwargs)
+        bound.apply_defaults()
+        arguments = {name: value for name, value in bound.arguments.items() if name != "self"}
         self._check_backbone_arguments(operator, arguments)
         setup_model = arguments.pop("_init_setup_model")
-        super().__init__(**self._backbone_kwargs(arguments, operator, cap_length, lambda_, disagreement))
+        replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
+            operator, cap_length, lambda_, operator_kwargs, arguments
+        )
+        super().__init__(
+            **{
+                **arguments,
+                "replay_buffer_class": replay_buffer_class,
+                "replay_buffer_kwargs": replay_buffer_kwargs,
+                "n_steps": 1,
+                "_init_setup_model": False,
+            }
+        )
         if setup_model:
             self._setup_model()
 
     def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
         """Refuse backbone arguments that contradict the operator (ValueError); the backbone's own rules."""
 
-    def _backbone_arguments(self, backbone: type, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
+    def _init_multistep(
+        self,
+        operator: str | TraceOperator,
+        cap_length: int,
+        lambda_: float,
+        operator_kwargs: dict[str, Any] | None,
+        arguments: dict[str, Any],
+    ) -> tuple[type[ReplayBuffer], dict[str, Any]]:
         """
-        The arguments of ``backbone.__init__`` (SB3's ``SAC``, ``TD3``, ...) bound to what the caller passed, with
-        its defaults filled in (``self`` left out): a multi-step class takes exactly its backbone's arguments, under
-        the same names (so that RL Zoo YAML and Optuna keys pass straight through), plus the trace arguments.
-        """
-        bound = inspect.signature(backbone.__init__).bind(self, *args, **kwargs)
-        bound.apply_defaults()
-        arguments = dict(bound.arguments)
-        del arguments["self"]
-        return arguments
+        Validate and keep the trace arguments (before the backbone's ``__init__``): the operator is built once here
+        with the backbone's ``gamma``, which validates the name, ``lambda_`` and the operator's own options.
 
-    def _backbone_kwargs(
-        self, arguments: dict[str, Any], operator: str | TraceOperator, cap_length: int, lambda_: float, disagreement: str
-    ) -> dict[str, Any]:
+        :param arguments: the backbone's arguments, bound
+        :return: the replay buffer class and kwargs to hand to SB3 (``segment_length`` set to ``cap_length``)
         """
-        The keyword arguments of the backbone's ``__init__`` from :meth:`_backbone_arguments`: the trace arguments are
-        validated and kept (:meth:`_init_multistep`), the buffer becomes a :class:`SequenceReplayBuffer`, SB3's
-        ``n_steps`` is 1 and the model is set up by the caller.
-        """
-        kwargs = dict(arguments)
-        kwargs["replay_buffer_class"], kwargs["replay_buffer_kwargs"] = self._init_multistep(
-            operator,
-            cap_length,
-            lambda_,
-            disagreement,
-            gamma=kwargs["gamma"],
-            buffer_size=kwargs["buffer_size"],
-            n_steps=kwargs["n_steps"],
-            replay_buffer_class=kwargs["replay_buffer_class"],
-            replay_buffer_kwargs=kwargs["replay_buffer_kwargs"],
-        )
-        kwargs.update(n_steps=1, _init_setup_model=False)
-        return kwargs
+        make_operator(operator, arguments["gamma"], lambda_, **(operator_kwargs or {}))
+        if not isinstance(cap_length, (int, np.integer)) or isinstance(cap_length, bool) or cap_length < 1:
+            raise ValueError(f"cap_length must be an integer >= 1, got {cap_length!r}")
+        if cap_length >= arguments["buffer_size"]:
+            raise ValueError(f"cap_length ({cap_length}) must be smaller than buffer_size ({arguments['buffer_size']})")
+        if arguments["n_steps"] != 1:
+            raise ValueError(
+                f"n_steps={arguments['n_steps']}: SB3's own n-step returns cannot be combined with a trace operator; "
+                f"use operator='nstep' with cap_length={arguments['n_steps']} instead"
+            )
+        replay_buffer_class = arguments["replay_buffer_class"]
+        if replay_buffer_class is None:
+            replay_buffer_class = SequenceReplayBuffer  # SequenceDictReplayBuffer for Dict spaces, see _setup_model
+        elif isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, HerReplayBuffer):
+            raise ValueError(
+                "HerReplayBuffer is not supported: its goal relabelling rewrites the goal of single transitions, while "
+                "the trace operators read segments of stored episodes and their behaviour log-probabilities under the "
+                "goal they were collected with; leave replay_buffer_class unset (Dict observation spaces then get a "
+                "SequenceDictReplayBuffer, without relabelling)"
+            )
+        elif not (isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, SequenceReplayBuffer)):
+            raise ValueError(
+                "replay_buffer_class must be SequenceReplayBuffer, SequenceDictReplayBuffer or a subclass, "
+                f"got {replay_buffer_class!r}"
+            )
+        kwargs = dict(arguments["replay_buffer_kwargs"] or {})
+        if kwargs.get("segment_length", cap_length) != cap_length:
+            raise ValueError(
+                f"replay_buffer_kwargs['segment_length'] ({kwargs['segment_length']}) differs from cap_length ({cap_length}); "
+                "the algorithm owns the segment length: set cap_length only"
+            )
+        kwargs["segment_length"] = cap_length
+        self.operator = operator
+        self.cap_length = int(cap_length)
+        self.lambda_ = float(lambda_)
+        self.operator_kwargs = dict(operator_kwargs or {})
+        return replay_buffer_class, kwargs
 
     def _setup_model(self) -> None:
         if isinstance(self.observation_space, spaces.Dict) and self.replay_buffer_class is SequenceReplayBuffer:
@@ -222,9 +193,10 @@ class MultiStepMixin(_Host):
         self._build_operator()
 
     def _build_operator(self) -> None:
-        self.trace_operator = make_operator(
-            self.operator, self.gamma, self.lambda_, strict=False, disagreement=self.disagreement
-        )
+        legacy = self.__dict__.pop("disagreement", None)  # a model saved by sb3_t4 0.1.0 (load sets its attributes)
+        if legacy is not None and "disagreement" in (operator_options(self.operator) or ()):
+            self.operator_kwargs = {"disagreement": legacy, **getattr(self, "operator_kwargs", {})}
+        self.trace_operator = make_operator(self.operator, self.gamma, self.lambda_, **self.operator_kwargs)
         self._reset_trace_stats()
 
     def learn(
@@ -280,10 +252,16 @@ class MultiStepMixin(_Host):
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
-        """As the backbone's, and also stages ``log beta`` of the buffer action (kept until it is stored)."""
+        """As the backbone's, and also keeps ``log beta`` of the buffer action, which the buffer stores beside it."""
         action, buffer_action, log_prob = self._sample_with_log_prob(learning_starts, action_noise, n_envs)
         self._last_log_prob = np.asarray(log_prob, dtype=np.float32).reshape(n_envs)
         return action, buffer_action
+
+    def _store_transition(self, replay_buffer: ReplayBuffer, *args: Any, **kwargs: Any) -> None:
+        """As SB3's, then ``log beta`` of the actions just stored, from :meth:`_sample_action`."""
+        super()._store_transition(replay_buffer, *args, **kwargs)
+        if isinstance(replay_buffer, SequenceReplayBuffer):
+            replay_buffer.set_newest_log_prob(self._last_log_prob)
 
     def _host_sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None, n_envs: int
@@ -302,47 +280,64 @@ class MultiStepMixin(_Host):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(action, buffer_action, log beta(buffer_action | s) [n_envs])``, NaN where the density is unknown."""
 
-    def _store_transition(self, replay_buffer: ReplayBuffer, *args: Any, **kwargs: Any) -> None:
-        if isinstance(replay_buffer, SequenceReplayBuffer):
-            replay_buffer.stage_log_prob(getattr(self, "_last_log_prob", None))
-        super()._store_transition(replay_buffer, *args, **kwargs)
-
     def _observation_tensor(self) -> th.Tensor:
         """The observation the policy saw (normalised when VecNormalize is used), as a tensor."""
-        obs_tensor, _ = self.policy.obs_to_tensor(self._last_obs)  # type: ignore[arg-type]
-        return obs_tensor  # type: ignore[return-value]
+        assert self._last_obs is not None, "no observation yet: learn() resets the environment first"
+        obs_tensor, _ = self.policy.obs_to_tensor(self._last_obs)
+        return cast(th.Tensor, obs_tensor)  # (a DictObs-like dict of tensors for Dict spaces, which the policy takes)
 
     # ------------------------------------------------------------------ training
 
-    @abstractmethod
+    def _sample_segments(self, batch_size: int) -> SequenceSamples:
+        """``batch_size`` segments of at most the operator's ``max_length`` transitions, normalised as SB3 samples."""
+        assert isinstance(self.replay_buffer, SequenceReplayBuffer), "the multi-step algorithms sample segments"
+        return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length)
+
+    @th.no_grad()
     def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
         """
-        The operator's target for each segment of ``data``, without gradient.
+        The operator's target for each segment of ``data``, without gradient: the one path of every backbone.
+
+        1. ``log pi`` at ``s_1 .. s_{L-1}`` when the operator reads it (:meth:`_target_policy`, on the valid rows);
+        2. the operator's traces (for T4, its draws and truncation points);
+        3. the values the operator reads on the rows those traces reach (:func:`~sb3_t4.algorithms.rows.plan_rows`,
+           :meth:`_target_values`): ``V(s_{i+1})`` at the bootstrap rows, ``Qbar(s_j, a_j)`` at the steps;
+        4. the operator's returns (:meth:`~sb3_t4.operators.TraceOperator.complete`; a ``closed_form`` operator gets
+           the one bootstrap value per segment it reads).
 
         :param data: ``[B, K]`` segments from the buffer
         :param ent_coef: SAC's entropy coefficient (``None`` for the backbones without one)
         :return: the operator's result; ``targets`` is ``[B]``, or ``[B, N]`` for a critic with ``N`` quantiles
         """
+        op = self.trace_operator
+        batch = TargetBatch(data, SegmentRows(data.mask > 0), ent_coef)
+        if op.reads_target_policy:
+            batch.policy = self._target_policy(batch)
+        log_pi = None if batch.policy is None else batch.rows.to_steps(batch.policy.log_pi)
+        traces = op.traces(batch.rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
+        plan = plan_rows(op, traces)
+        values, q_values = self._target_values(batch, plan)
+        if op.closed_form:
+            return op.complete(traces, data.rewards, data.terminations, data.mask, lengths=plan.lengths, last_values=values)
+        shape = batch.rows.shape
+        next_values = put_rows(shape, plan.v_index, values)
+        q_taken = None if plan.q_index is None or q_values is None else put_rows(shape, plan.q_index, q_values)
+        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, plan.lengths)
 
-    def _target_rows(self, traces: th.Tensor) -> tuple[th.Tensor, th.Tensor | None, th.Tensor]:
+    @abstractmethod
+    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
         """
-        Which rows the operator will read: ``next_values`` at ``i < E`` (only ``i = E - 1``
-        when the operator bootstraps at the last step only) and ``q_taken`` at ``1 <= j < E``,
-        with ``E`` the effective length. Both ``[B, K]`` bool, then ``E`` ``[B]`` (for
-        :meth:`~sb3_t4.operators.TraceOperator.complete`).
+        The target policy's ``log pi(a_{i+1} | s_{i+1})`` on the valid rows ``i`` (``a_{i+1}``:
+        ``batch.rows.successors(batch.data.actions)``), and what was computed on the way, which
+        :meth:`_target_values` may reuse (it finds it in ``batch.policy``).
         """
-        reads_q = "q_taken" in self.trace_operator.reads
-        if traces.shape[1] == 1:  # one-transition segments (one_step): E = 1, one bootstrap row, no q_taken row
-            rows = th.ones(traces.shape, dtype=th.bool, device=traces.device)
-            return rows, (~rows if reads_q else None), th.ones(traces.shape[0], dtype=th.long, device=traces.device)
-        lengths = effective_lengths(traces)  # [B]
-        index = th.arange(traces.shape[1], device=traces.device)[None, :]  # [1, K]
-        if self.trace_operator.bootstrap_all:
-            v_rows = index < lengths[:, None]
-        else:
-            v_rows = index == (lengths[:, None] - 1)
-        q_rows = (index >= 1) & (index < lengths[:, None]) if reads_q else None
-        return v_rows, q_rows, lengths
+
+    @abstractmethod
+    def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        ``V(s_{i+1})`` on the bootstrap rows ``plan.v_index`` ``[n_v(, N)]`` and ``Qbar(s_j, a_j)`` on the steps
+        ``plan.q_index`` ``[n_q(, N)]`` (``None`` when ``plan.q_index`` is), in the order of the indices.
+        """
 
     def _reset_trace_stats(self) -> None:
         # Running sums over the gradient steps of one train() call, kept as tensors (no device sync per step):
@@ -353,7 +348,7 @@ class MultiStepMixin(_Host):
     def _accumulate_trace_stats(self, result: TraceResult, mask: th.Tensor) -> None:
         # Traces and p are zero at column 0 and past the valid length (the traces() contract), so their plain sums
         # are the sums over the valid j >= 1; the buffer's mask is a prefix of ones, so there are sum(mask) - B of them.
-        columns = [result.lengths.sum().to(result.traces.dtype), result.traces.sum(), mask.sum() - mask.shape[0]]
+        columns = [result.lengths.sum().to(result.coefs.dtype), result.coefs.sum(), mask.sum() - mask.shape[0]]
         if result.disagreement is not None:
             columns.append(result.disagreement.nansum())
         stats = th.stack(columns)
@@ -471,71 +466,6 @@ def set_random_state(model: MultiStepMixin, state: dict[str, Any]) -> None:
     model.action_space.np_random.bit_generator.state = state["action_space"]
 
 
-def flat_rows(rows: th.Tensor) -> th.Tensor:
-    """The ``True`` entries of a ``[B, K]`` bool tensor as flat indices ``b * K + i`` ``[n]``, in row-major order."""
-    return rows.reshape(-1).nonzero().squeeze(1)
-
-
-def last_rows(mask: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """
-    The valid lengths ``L`` ``[B]`` of a ``[B, K]`` mask whose valid entries are a prefix (as the buffer samples them)
-    and the flat indices ``b * K + L_b - 1`` (:func:`flat_rows` order) of each segment's last valid row.
-    """
-    batch, horizon = mask.shape
-    lengths = (mask > 0).sum(dim=1)
-    return lengths, th.arange(batch, device=mask.device) * horizon + (lengths - 1)
-
-
-def take_rows(x: Observations, index: th.Tensor) -> Observations:
-    """The entries ``index`` (flat, :func:`flat_rows`) of a ``[B, K, *extra]`` tensor (or dict of them): ``[n, *extra]``."""
-    if isinstance(x, DictObs):
-        return DictObs({key: take_rows(value, index) for key, value in x.items()})
-    flat = x.reshape(-1, *x.shape[2:])
-    if index.numel() == flat.shape[0]:  # every row (the indices of flat_rows are sorted and distinct)
-        return flat
-    return flat.index_select(0, index)
-
-
-def put_rows(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
-    """``[B, K, *extra]`` holding ``values`` (``[n, *extra]``) at the flat indices ``index`` and NaN elsewhere."""
-    batch, horizon = shape
-    if index.numel() == batch * horizon:  # every row, in order
-        return values.reshape(batch, horizon, *values.shape[1:])
-    out = th.full((batch * horizon, *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
-    out.index_copy_(0, index, values)
-    return out.reshape(batch, horizon, *values.shape[1:])
-
-
-def put_successors(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
-    """
-    :func:`successor_to_step` on flat indices: ``values`` of the rows ``i`` at ``index`` (``b * K + i``) placed at step
-    ``j = i + 1`` of a ``[B, K, *extra]`` tensor, NaN elsewhere (a row ``K - 1`` has no step to go to).
-    """
-    batch, horizon = shape
-    out = th.full((batch * (horizon + 1), *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
-    out.index_copy_(0, index + index // horizon + 1, values)  # row b, column i + 1 of a [B, K + 1] layout
-    return out.reshape(batch, horizon + 1, *values.shape[1:])[:, :horizon]
-
-
-def scatter_rows(rows: th.Tensor, values: th.Tensor) -> th.Tensor:
-    """``[B, K, *extra]`` tensor holding ``values`` (``[n, *extra]``) at the ``True`` entries of ``rows`` and NaN elsewhere."""
-    out = th.full((*rows.shape, *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
-    out[rows] = values
-    return out
-
-
-def successor_to_step(mask: th.Tensor, successor_values: th.Tensor) -> th.Tensor:
-    """
-    Re-index per-transition values of the successor ``(s_{i+1}, a_{i+1})``, given on the valid
-    rows ``i`` of ``mask`` (``[n_valid, *extra]``), to step ``j = i + 1``: ``[B, K, *extra]``,
-    NaN at column 0 and wherever no valid row supplies the value.
-    """
-    shifted = scatter_rows(mask, successor_values)
-    out = th.full_like(shifted, float("nan"))
-    out[:, 1:] = shifted[:, :-1]
-    return out
-
-
 def fused_adam_supported(device: th.device | str) -> bool:
     """Whether the installed torch has a fused Adam for float32 parameters on ``device`` (CPU from torch 2.4, CUDA)."""
     try:
@@ -547,13 +477,30 @@ def fused_adam_supported(device: th.device | str) -> bool:
     return True
 
 
-#: The trace arguments every multi-step backbone adds to its SB3 backbone's: ``(name, default, annotation)``.
-TRACE_ARGUMENTS = (
-    ("operator", "t4", "str | TraceOperator"),
-    ("cap_length", 5, "int"),
-    ("lambda_", 0.7, "float"),
-    ("disagreement", "paper", "str"),
-)
+def _with_deprecated_disagreement(
+    operator: str | TraceOperator, operator_kwargs: dict[str, Any] | None, kwargs: dict[str, Any]
+) -> dict[str, Any] | None:
+    """
+    ``operator_kwargs`` with sb3_t4 0.1.0's ``disagreement=`` argument, popped from ``kwargs``, folded in (with a
+    ``DeprecationWarning``): for the operators that take it, as ``operator_kwargs["disagreement"]``; dropped for the
+    others, as 0.1.0 ignored it there.
+    """
+    if "disagreement" not in kwargs:
+        return operator_kwargs
+    disagreement = kwargs.pop("disagreement")
+    warnings.warn(
+        "disagreement= is deprecated and will be removed in sb3_t4 0.3.0; use operator_kwargs=dict(disagreement=...)",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    if "disagreement" not in (operator_options(operator_class(operator)) or ()) or isinstance(operator, TraceOperator):
+        return operator_kwargs
+    merged = dict(operator_kwargs or {})
+    if merged.setdefault("disagreement", disagreement) != disagreement:
+        raise ValueError(
+            f"disagreement={disagreement!r} contradicts operator_kwargs['disagreement']={merged['disagreement']!r}"
+        )
+    return merged
 
 
 def multistep_signature(backbone: type) -> inspect.Signature:

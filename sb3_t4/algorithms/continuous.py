@@ -6,28 +6,20 @@ including SB3's uniform warm-up and Gaussian action noise, and the stacked pass 
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import NamedTuple
+from typing import cast
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.preprocessing import get_action_dim
 
-from sb3_t4.algorithms.base import MultiStepMixin, flat_rows, last_rows, put_rows, take_rows
-from sb3_t4.buffers import SequenceSamples
+from sb3_t4.algorithms.base import MultiStepMixin
+from sb3_t4.algorithms.rows import TargetBatch, TargetPlan, take_rows
 from sb3_t4.densities import is_gaussian_noise, noise_gaussian, uniform_log_prob, uniform_plus_noise_log_prob
-from sb3_t4.operators import NStep, TraceOperator, TraceResult, Traces, nstep_return_from_last, operator_class
+from sb3_t4.operators import TraceOperator, operator_class
 
-__all__ = ["ContinuousMultiStepMixin", "TargetRows", "check_behaviour_noise"]
-
-
-class TargetRows(NamedTuple):
-    """The rows a target evaluates (:meth:`ContinuousMultiStepMixin._target_plan`)."""
-
-    traces: Traces | None  # None: the closed-form n-step return (no traces drawn, no [B, K] values)
-    v_rows: th.Tensor | None  # [B, K] bool, the bootstrap rows (None with the closed-form n-step return)
-    q_rows: th.Tensor | None  # [B, K] bool, the rows of q_taken (None when the operator does not read it)
-    lengths: th.Tensor  # [B] effective lengths
-    v_index: th.Tensor  # the bootstrap rows, flat (flat_rows order)
+__all__ = ["ContinuousMultiStepMixin", "check_behaviour_noise"]
 
 
 class ContinuousMultiStepMixin(MultiStepMixin):
@@ -39,7 +31,14 @@ class ContinuousMultiStepMixin(MultiStepMixin):
     in the pass that selects the action.
     """
 
-    critic_target: th.nn.Module  # the backbone's twin target critic (SAC's, TD3's)
+    # the backbone's (SAC's, TD3's)
+    critic_target: th.nn.Module  # the twin target critic
+    actor: th.nn.Module
+    action_space: spaces.Box
+
+    @property
+    def _action_shape(self) -> tuple[int, ...]:
+        return self.action_space.shape
 
     def _sample_with_log_prob(
         self, learning_starts: int, action_noise: ActionNoise | None, n_envs: int
@@ -48,7 +47,7 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         SB3's action selection with ``log beta`` of the buffer action from the same actor pass; operators that never
         read ``log beta`` get NaN and SB3's own ``_sample_action``, at no extra cost.
         """
-        action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+        action_dim = get_action_dim(self.action_space)
         if not self.trace_operator.reads_behaviour:
             action, buffer_action = self._host_sample_action(learning_starts, action_noise, n_envs)
             return action, buffer_action, np.full(n_envs, np.nan, dtype=np.float32)
@@ -72,7 +71,7 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         SB3's ``collect_rollouts`` has just set it before every action, and another call walks every module again
         (about 0.1 ms per env step on CPU).
         """
-        if self.policy.training or self.actor.training:  # type: ignore[attr-defined]
+        if self.policy.training or self.actor.training:
             self.policy.set_training_mode(False)
 
     def _scaled_policy_action(self, actions: th.Tensor, action_noise: ActionNoise | None) -> np.ndarray:
@@ -80,7 +79,7 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         The buffer action (scaled to ``[-1, 1]``) that SB3's ``_sample_action`` makes of the actor's ``actions``: the
         same numpy round trip through the env's bounds as ``predict`` then ``scale_action``, plus the action noise.
         """
-        unscaled = self.policy.unscale_action(actions.cpu().numpy().reshape((-1, *self.action_space.shape)))  # type: ignore[misc]
+        unscaled = self.policy.unscale_action(actions.cpu().numpy().reshape((-1, *self._action_shape)))
         scaled = self.policy.scale_action(unscaled)
         if action_noise is not None:
             scaled = np.clip(scaled + action_noise(), -1, 1)
@@ -97,55 +96,28 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         :param noise: mean and std ``[n_envs, d]`` of the action noise's next draw (``None`` without noise)
         """
 
-    def _closed_form_nstep(self) -> bool:
+    @abstractmethod
+    def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        Whether the target is the built-in uncorrected n-step return, which reads ``V`` at the last valid step of
-        each segment only: the target then evaluates that one row per segment and takes the return in closed form,
-        without the ``[B, K]`` book-keeping of the general path (same targets).
+        The actions ``a~`` at ``s_{i+1}`` of the bootstrap rows ``v_index`` ``[n_v, d]`` that ``V`` evaluates the
+        target critic at, and what ``V`` adds to ``min_k Qbar_k(s_{i+1}, a~)`` (``[n_v]``; ``None`` for nothing).
         """
-        return type(self.trace_operator) is NStep
 
-    def _target_plan(self, mask: th.Tensor, log_pi: th.Tensor | None, log_mu: th.Tensor | None) -> TargetRows:
-        """The operator's traces and the rows of the values it reads, for the segments of the bool ``mask`` [B, K]."""
-        if self._closed_form_nstep():
-            lengths, v_index = last_rows(mask)
-            return TargetRows(None, None, None, lengths, v_index)
-        traces = self.trace_operator.traces(mask, log_pi=log_pi, log_mu=log_mu)
-        v_rows, q_rows, lengths = self._target_rows(traces.coefs)
-        return TargetRows(traces, v_rows, q_rows, lengths, flat_rows(v_rows))
-
-    def _complete_target(
-        self, data: SequenceSamples, rows: TargetRows, values: th.Tensor, q_taken: th.Tensor | None
-    ) -> TraceResult:
-        """The targets, given the bootstrap values ``values`` ``[n]`` at ``rows.v_index`` and ``q_taken``."""
-        op = self.trace_operator
-        if rows.traces is None:  # the closed-form n-step return
-            targets = nstep_return_from_last(data.rewards, data.terminations, rows.lengths, values, op.gamma)
-            return TraceResult(targets, rows.lengths, op.traces(data.mask).coefs, None)
-        next_values = put_rows((data.mask.shape[0], data.mask.shape[1]), rows.v_index, values)
-        return op.complete(rows.traces, data.rewards, data.terminations, data.mask, next_values, q_taken, rows.lengths)
-
-    def _target_critic_rows(
-        self, data: SequenceSamples, v_index: th.Tensor, next_actions: th.Tensor, q_rows: th.Tensor | None
-    ) -> tuple[th.Tensor, th.Tensor | None]:
+    def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        ``min_j Qbar_j`` at ``(s_{i+1}, next_actions)`` on the bootstrap rows ``v_index`` (flat, :func:`flat_rows`) and
-        at the stored ``(s_j, a_j)`` on ``q_rows``, in one stacked pass of the target critic.
-
-        :return: the bootstrap Q-values ``[n]`` (in the order of ``v_index``) and ``q_taken`` ``[B, K]`` (``None``
-            without ``q_rows``, NaN outside them)
+        ``min_k Qbar_k`` at ``(s_{i+1}, a~)`` on the bootstrap rows (plus the backbone's term, SAC's entropy) and at the
+        stored ``(s_j, a_j)`` on the steps, in one stacked pass of the twin target critic.
         """
-        obs_rows, action_rows = take_rows(data.next_observations, v_index), next_actions
-        q_index = None
-        if q_rows is not None:
-            q_index = flat_rows(q_rows)
-            obs_rows = th.cat([obs_rows, take_rows(data.observations, q_index)])
-            action_rows = th.cat([action_rows, take_rows(data.actions, q_index)])
-        q_values = th.cat(self.critic_target(obs_rows, action_rows), dim=1)
-        q_min = th.min(q_values, dim=1).values
+        data = batch.data
+        next_actions, extra = self._bootstrap_actions(batch, plan.v_index)
+        observations, actions = take_rows(data.next_observations, plan.v_index), next_actions
+        if plan.q_index is not None:  # (th.cat also joins DictObs, key by key)
+            observations = th.cat([cast(th.Tensor, observations), cast(th.Tensor, take_rows(data.observations, plan.q_index))])
+            actions = th.cat([actions, cast(th.Tensor, take_rows(data.actions, plan.q_index))])
+        q_min = th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
         n_bootstrap = next_actions.shape[0]
-        q_taken = None if q_index is None else put_rows(tuple(q_rows.shape), q_index, q_min[n_bootstrap:])
-        return q_min[:n_bootstrap], q_taken
+        bootstrap = q_min[:n_bootstrap] if extra is None else q_min[:n_bootstrap] + extra
+        return bootstrap, None if plan.q_index is None else q_min[n_bootstrap:]
 
 
 def check_behaviour_noise(operator: str | TraceOperator, action_noise: ActionNoise | None) -> None:

@@ -7,11 +7,12 @@ from abc import abstractmethod
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.noise import ActionNoise
 
-from sb3_t4.algorithms.base import MultiStepMixin, scatter_rows, successor_to_step
+from sb3_t4.algorithms.base import MultiStepMixin
+from sb3_t4.algorithms.rows import TargetBatch, TargetPlan, TargetPolicy, take_rows
 from sb3_t4.buffers import SequenceSamples
-from sb3_t4.operators import TraceResult
 
 __all__ = ["DiscreteMultiStepMixin"]
 
@@ -26,16 +27,17 @@ class DiscreteMultiStepMixin(MultiStepMixin):
     Target policy: greedy with respect to the target network, so that
     ``V(s) = max_a Qbar(s, a) = E_pi Qbar(s, .)`` and the operators keep ``Q^pi`` as their
     fixed point; ``log pi(a | s)`` is then 0 on the greedy action and ``-inf`` elsewhere.
-    A backbone implements :meth:`_target_values` (``[n, N, |A|]``, ``N`` quantiles, 1 for
-    DQN) and :meth:`_online_greedy`.
+    A backbone implements :meth:`_target_values_at` (``[n, N, |A|]``, ``N`` quantiles, 1 for
+    DQN), :meth:`_online_greedy` and :meth:`_loss`.
     """
 
     # the backbone's (DQN's, QR-DQN's)
+    action_space: spaces.Discrete
     max_grad_norm: float | None
     exploration_rate: float
 
     @abstractmethod
-    def _target_values(self, observations: th.Tensor) -> th.Tensor:
+    def _target_values_at(self, observations: th.Tensor) -> th.Tensor:
         """Target-network values ``[n, N, |A|]`` (``N = 1`` for a scalar Q-network)."""
 
     @abstractmethod
@@ -57,9 +59,7 @@ class DiscreteMultiStepMixin(MultiStepMixin):
 
         losses = []
         for _ in range(gradient_steps):
-            replay_data: SequenceSamples = self.replay_buffer.sample(  # type: ignore[union-attr,assignment,call-arg]
-                batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length
-            )
+            replay_data = self._sample_segments(batch_size)
             with th.no_grad():
                 result = self._multistep_target(replay_data)
             self._accumulate_trace_stats(result, replay_data.mask)
@@ -83,7 +83,7 @@ class DiscreteMultiStepMixin(MultiStepMixin):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         warmup = self._in_warmup(learning_starts)
         action, buffer_action = self._host_sample_action(learning_starts, action_noise, n_envs)
-        n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
+        n_actions = int(self.action_space.n)
         actions = np.asarray(buffer_action).reshape(-1)
         if warmup:
             return action, buffer_action, np.full(actions.shape, -math.log(n_actions), dtype=np.float32)
@@ -94,46 +94,37 @@ class DiscreteMultiStepMixin(MultiStepMixin):
         with np.errstate(divide="ignore"):
             return action, buffer_action, np.log(prob).astype(np.float32)
 
-    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
+    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
         """
-        Targets ``[B, N]`` (one per quantile; ``N = 1`` for DQN) in the per-segment trace result.
-
-        One target-network pass over ``s_1 .. s_L`` gives the bootstrap values
-        ``V(s_{i+1}) = Qbar(s_{i+1}, greedy)``, ``q_taken[j] = Qbar(s_j, a_j)`` and
-        ``log_pi[j]`` (0 if ``a_j`` is greedy, ``-inf`` otherwise); operators that read
-        neither are evaluated at the bootstrap rows only. Quantiles are extra columns of the
-        operator (:meth:`~sb3_t4.operators.TraceOperator.complete`); the traces (for T4, its
-        draws and truncation point) are computed once per segment and shared by all its quantiles.
+        Greedy for the target network: ``log pi(a_{i+1} | s_{i+1})`` is 0 if ``a_{i+1}`` is its greedy action at
+        ``s_{i+1}`` (greedy for the mean over quantiles), ``-inf`` otherwise. One target-network pass over the valid
+        rows; its values and greedy actions are kept for :meth:`_target_values`.
         """
-        op = self.trace_operator
-        mask = data.mask > 0  # [B, K]
-        batch, horizon = mask.shape
-        actions = data.actions.reshape(batch, horizon).long()  # [B, K]
-        needs_all_rows = op.reads_target_policy or "q_taken" in op.reads
-        log_pi = None
-        successor_q = None
-        if needs_all_rows:
-            values = self._target_values(data.next_observations[mask])  # [n_valid, N, A]
-            greedy = values.mean(dim=1).argmax(dim=1)  # [n_valid]
-            successor = th.roll(actions, shifts=-1, dims=1)[mask]  # a_{i+1} beside s_{i+1}
-            log_pi = successor_to_step(mask, th.where(successor == greedy, 0.0, -math.inf))
-            successor_q = _gather_actions(values, successor)  # [n_valid, N]
-            bootstrap_all = _gather_actions(values, greedy)  # [n_valid, N]
-        log_mu = data.log_probs if op.reads_behaviour else None
-        traces = op.traces(mask, log_pi=log_pi, log_mu=log_mu)
-        v_rows, q_rows, lengths = self._target_rows(traces.coefs)
+        data, rows = batch.data, batch.rows
+        values = self._target_values_at(take_rows(data.next_observations, rows.valid))  # [n_valid, N, A]
+        greedy = values.mean(dim=1).argmax(dim=1)  # [n_valid]
+        successor = rows.successors(data.actions).reshape(-1).long()  # a_{i+1} beside s_{i+1}
+        return TargetPolicy(th.where(successor == greedy, 0.0, -math.inf), (values, greedy))
 
-        if needs_all_rows:
-            bootstrap = bootstrap_all[v_rows[mask]]
-        else:
-            values = self._target_values(data.next_observations[v_rows])
-            bootstrap = _gather_actions(values, values.mean(dim=1).argmax(dim=1))
-        next_values = scatter_rows(v_rows, bootstrap)  # [B, K, N]
-        q_taken = None
-        if q_rows is not None:
-            assert successor_q is not None
-            q_taken = successor_to_step(mask, successor_q)  # [B, K, N]
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, lengths)
+    def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        ``V(s_{i+1}) = Qbar(s_{i+1}, greedy)`` ``[n_v, N]`` and ``q_taken = Qbar(s_j, a_j)`` ``[n_q, N]``. Operators
+        that read ``q_taken`` get one target-network pass over the valid rows (``s_j`` is ``s_{i+1}`` of row
+        ``j - 1``), shared with :meth:`_target_policy`; the others one pass over the bootstrap rows.
+        """
+        data, rows = batch.data, batch.rows
+        if batch.policy is None and plan.q_index is not None:
+            batch.policy = self._target_policy(batch)
+        if batch.policy is None:
+            values = self._target_values_at(take_rows(data.next_observations, plan.v_index))
+            return _gather_actions(values, values.mean(dim=1).argmax(dim=1)), None
+        values, greedy = batch.policy.state
+        keep = rows.position(plan.v_index)
+        bootstrap = _gather_actions(values[keep], greedy[keep])
+        if plan.q_index is None:
+            return bootstrap, None
+        taken = take_rows(data.actions, plan.q_index).reshape(-1).long()  # a_j
+        return bootstrap, _gather_actions(values[rows.position(plan.q_index - 1)], taken)
 
 
 def _gather_actions(values: th.Tensor, actions: th.Tensor) -> th.Tensor:

@@ -44,7 +44,7 @@ class DQNMultiStep(DiscreteMultiStepMixin, DQN):
     policy: DQNPolicy
     _default_tb_log_name = "DQNMultiStep"
 
-    def _target_values(self, observations: th.Tensor) -> th.Tensor:
+    def _target_values_at(self, observations: th.Tensor) -> th.Tensor:
         return self.q_net_target(observations)[:, None, :]
 
     def _online_greedy(self, observations: th.Tensor) -> th.Tensor:

@@ -45,7 +45,7 @@ class QRDQNMultiStep(DiscreteMultiStepMixin, QRDQN):
     policy: QRDQNPolicy
     _default_tb_log_name = "QRDQNMultiStep"
 
-    def _target_values(self, observations: th.Tensor) -> th.Tensor:
+    def _target_values_at(self, observations: th.Tensor) -> th.Tensor:
         return self.quantile_net_target(observations)
 
     def _online_greedy(self, observations: th.Tensor) -> th.Tensor:

@@ -12,11 +12,10 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import flat_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
-from sb3_t4.buffers import SequenceSamples
+from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
 from sb3_t4.densities import squashed_gaussian_log_prob_np
-from sb3_t4.operators import TraceOperator, TraceResult, operator_class
+from sb3_t4.operators import TraceOperator, operator_class
 
 __all__ = ["SACMultiStep"]
 
@@ -89,45 +88,35 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
 
     # ------------------------------------------------------------------ training
 
-    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
+    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
         """
-        The operator's target for each segment (no gradient).
-
-        ``next_values[b, i] = min_j Qbar_j(s_{i+1}, a~) - alpha log pi(a~ | s_{i+1})`` with
-        ``a~ ~ pi(. | s_{i+1})``, ``q_taken[b, j] = min_j Qbar_j(s_j, a_j)`` and
-        ``log_pi[b, j] = log pi(a_j | s_j)``. One actor pass covers ``s_1 .. s_L`` (the
-        distribution at ``s_{i+1}`` serves both the bootstrap sample and ``log_pi`` of
-        ``a_{i+1}``); it is skipped for operators that do not read ``log_pi``, and the
-        critic is evaluated only at the rows the operator reads (for T4, up to its sampled
-        truncation point), in one stacked pass.
+        ``log pi(a_{i+1} | s_{i+1})`` under the current actor, from one actor pass over the valid rows; the
+        distribution is kept, so that the bootstrap samples ``a~`` of :meth:`_bootstrap_actions` come from it.
         """
-        assert ent_coef is not None, "SAC's target needs the entropy coefficient"
-        op = self.trace_operator
-        mask = data.mask > 0  # [B, K]
-        shape = (mask.shape[0], mask.shape[1])
-        log_pi = None
-        dist = None
-        if op.reads_target_policy:
-            valid = flat_rows(mask)  # the valid rows i, flat
-            mean, log_std, _ = self.actor.get_action_dist_params(take_rows(data.next_observations, valid))  # [n_valid, d]
-            dist = self.actor.action_dist.proba_distribution(mean, log_std)
-            successor_actions = take_rows(data.actions, (valid + 1).clamp(max=mask.numel() - 1))  # a_{i+1} beside s_{i+1}
-            log_pi = put_successors(shape, valid, dist.log_prob(successor_actions))
-        rows = self._target_plan(mask, log_pi, data.log_probs if op.reads_behaviour else None)
+        data, rows = batch.data, batch.rows
+        mean, log_std, _ = self.actor.get_action_dist_params(take_rows(data.next_observations, rows.valid))
+        dist = self.actor.action_dist.proba_distribution(mean, log_std)
+        return TargetPolicy(dist.log_prob(rows.successors(data.actions)), dist)
 
-        if dist is None:
-            # (with gSDE, dist_kwargs carries the latent features of these rows)
-            next_observations = take_rows(data.next_observations, rows.v_index)
-            mean_v, log_std_v, dist_kwargs = self.actor.get_action_dist_params(next_observations)
-            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean_v, log_std_v, **dist_kwargs)
+    def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        ``a~ ~ pi(. | s_{i+1})`` of the current actor and ``- alpha log pi(a~ | s_{i+1})``: SB3's SAC target, whose
+        ``V(s) = min_k Qbar_k(s, a~) - alpha log pi(a~ | s)``. Drawn from :meth:`_target_policy`'s distribution when
+        there is one (one draw per valid row, kept at the bootstrap rows), from an actor pass at the bootstrap rows
+        otherwise (with gSDE, its latent features).
+        """
+        if batch.policy is None:
+            observations = take_rows(batch.data.next_observations, v_index)
+            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(observations)
+            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
         else:
-            # a~ drawn from the distribution of the valid rows (the one that gave log_pi), kept at the bootstrap rows
-            keep = rows.v_rows.reshape(-1)[valid]  # type: ignore[union-attr]
+            dist = batch.policy.state
+            keep = batch.rows.position(v_index)
             all_actions = dist.sample()
             all_log_prob = dist.log_prob(all_actions, dist.gaussian_actions)
             next_actions, next_log_prob = all_actions[keep], all_log_prob[keep]
-        bootstrap, q_taken = self._target_critic_rows(data, rows.v_index, next_actions, rows.q_rows)
-        return self._complete_target(data, rows, bootstrap - ent_coef * next_log_prob, q_taken)
+        assert batch.ent_coef is not None, "SAC's target needs the entropy coefficient"
+        return next_actions, -(batch.ent_coef * next_log_prob)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """As :meth:`stable_baselines3.SAC.train`, except the critic target comes from :meth:`_multistep_target`."""
@@ -141,9 +130,7 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
         actor_losses, critic_losses = [], []
 
         for gradient_step in range(gradient_steps):
-            replay_data: SequenceSamples = self.replay_buffer.sample(  # type: ignore[union-attr,assignment,call-arg]
-                batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length
-            )
+            replay_data = self._sample_segments(batch_size)
             observations, actions = replay_data.observations[:, 0], replay_data.actions[:, 0]
 
             if self.use_sde:

@@ -12,11 +12,10 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.base import flat_rows, put_successors, take_rows
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
-from sb3_t4.buffers import SequenceSamples
+from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
 from sb3_t4.densities import clipped_gaussian_log_prob, clipped_gaussian_log_prob_np
-from sb3_t4.operators import TraceOperator, TraceResult, operator_class
+from sb3_t4.operators import TraceOperator, operator_class
 
 __all__ = ["TD3MultiStep"]
 
@@ -89,39 +88,25 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
 
     # ------------------------------------------------------------------ training
 
-    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
+    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
         """
-        The operator's target for each segment (no gradient).
-
-        ``next_values[b, i] = min_j Qbar_j(s_{i+1}, clip(mubar(s_{i+1}) + clip(eps, -c, c), -1, 1))``,
-        ``q_taken[b, j] = min_j Qbar_j(s_j, a_j)``, and ``log_pi[b, j]`` the clipped Gaussian
-        ``N(mubar(s_j), target_policy_noise^2)`` at ``a_j``. One target-actor pass covers
-        ``s_1 .. s_L`` when ``log_pi`` is read; the critic is evaluated only at the rows the
-        operator reads, in one stacked pass.
+        ``log pi(a_{i+1} | s_{i+1})``: the clipped Gaussian ``N(mubar(s_{i+1}), target_policy_noise^2)`` at the stored
+        action, from one target-actor pass over the valid rows; the means are kept for :meth:`_bootstrap_actions`.
         """
-        op = self.trace_operator
-        mask = data.mask > 0  # [B, K]
-        shape = (mask.shape[0], mask.shape[1])
-        log_pi = None
-        target_means = None
-        if op.reads_target_policy:
-            valid = flat_rows(mask)  # the valid rows i, flat
-            target_means = self.actor_target(take_rows(data.next_observations, valid))  # [n_valid, d]
-            successor_actions = take_rows(data.actions, (valid + 1).clamp(max=mask.numel() - 1))  # a_{i+1} beside s_{i+1}
-            log_pi = put_successors(
-                shape, valid, clipped_gaussian_log_prob(successor_actions, target_means, self.target_policy_noise)
-            )
-        rows = self._target_plan(mask, log_pi, data.log_probs if op.reads_behaviour else None)
+        data, rows = batch.data, batch.rows
+        means = self.actor_target(take_rows(data.next_observations, rows.valid))  # [n_valid, d]
+        log_pi = clipped_gaussian_log_prob(rows.successors(data.actions), means, self.target_policy_noise)
+        return TargetPolicy(log_pi, means)
 
-        if target_means is None:
-            means_v = self.actor_target(take_rows(data.next_observations, rows.v_index))
+    def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """SB3's TD3 target actions ``clip(mubar(s_{i+1}) + clip(eps, -c, c), -1, 1)``, ``eps ~ N(0, sigma^2)``."""
+        if batch.policy is None:
+            means = self.actor_target(take_rows(batch.data.next_observations, v_index))
         else:
-            means_v = target_means[rows.v_rows.reshape(-1)[valid]]  # type: ignore[union-attr]
-        smoothing = th.empty_like(means_v).normal_(0, self.target_policy_noise)
+            means = batch.policy.state[batch.rows.position(v_index)]
+        smoothing = th.empty_like(means).normal_(0, self.target_policy_noise)
         smoothing = smoothing.clamp(-self.target_noise_clip, self.target_noise_clip)
-        next_actions = (means_v + smoothing).clamp(-1, 1)
-        bootstrap, q_taken = self._target_critic_rows(data, rows.v_index, next_actions, rows.q_rows)
-        return self._complete_target(data, rows, bootstrap, q_taken)
+        return (means + smoothing).clamp(-1, 1), None
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """As :meth:`stable_baselines3.TD3.train`, except the critic target comes from :meth:`_multistep_target`."""
@@ -131,9 +116,7 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         actor_losses, critic_losses = [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            replay_data: SequenceSamples = self.replay_buffer.sample(  # type: ignore[union-attr,assignment,call-arg]
-                batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length
-            )
+            replay_data = self._sample_segments(batch_size)
             observations, actions = replay_data.observations[:, 0], replay_data.actions[:, 0]
 
             with th.no_grad():

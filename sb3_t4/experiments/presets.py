@@ -12,9 +12,19 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterable, Mapping, Sequence
 
-from sb3_t4.operators import DISAGREEMENTS, OPERATORS, RegistryView, operator_options, operator_order
+from sb3_t4.operators import OPERATORS, operator_order
+from sb3_t4.registry import RegistryView
 
-__all__ = ["PRESETS", "EnvBudget", "Preset", "Variant", "cap_variants", "estimate_cost", "get_preset"]
+__all__ = [
+    "PRESETS",
+    "EnvBudget",
+    "Preset",
+    "Variant",
+    "cap_variants",
+    "estimate_cost",
+    "get_preset",
+    "operator_kwargs_param",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,7 +35,7 @@ class Variant:
     :param name: unique key (the run folder's name, the label in tables and plots)
     :param algo: RL Zoo ``--algo`` (``sac``, ``td3``, ``sac_t4``, ``sac_nstep``, ...)
     :param params: ``-params`` overrides, each value a Python expression as RL Zoo evaluates it
-        (strings need inner quotes: ``{"disagreement": "'coupling'"}``)
+        (strings need inner quotes: ``{"operator_kwargs": "dict(disagreement='coupling')"}``)
     :param label: human-readable name for plots
     """
 
@@ -134,11 +144,16 @@ def _params(**params: str) -> tuple[tuple[str, str], ...]:
     return tuple(params.items())
 
 
+def operator_kwargs_param(**options: object) -> str:
+    """The ``-params`` value of ``operator_kwargs`` (a Python expression, as RL Zoo evaluates it): ``dict(k='v')``."""
+    return "dict(" + ",".join(f"{key}={value!r}" for key, value in options.items()) + ")"
+
+
 def _operators(backbone: str) -> tuple[Variant, ...]:
     """
     One-step, SB3's own ``n_steps=5``, then every registered operator but one-step in report order (``order``), with
-    one variant per disagreement proxy for the operators that take one (T4): for the built-in operators nstep, PQL,
-    Retrace, T4 (paper proxy) and T4 (coupling proxy).
+    one variant per value of the first option the operator declares choices for (``option_choices``; the first value
+    keeps the plain name): for the built-in operators nstep, PQL, Retrace, T4 (paper proxy) and T4 (coupling proxy).
     """
     upper = backbone.upper()
     variants = [
@@ -149,15 +164,16 @@ def _operators(backbone: str) -> tuple[Variant, ...]:
         if operator == "one_step":
             continue
         label = f"{upper}-{OPERATORS[operator].label or operator}"
-        options = operator_options(operator)
-        if options is not None and "disagreement" in options:
-            for i, kind in enumerate(DISAGREEMENTS):
-                name = f"{backbone}_{operator}" if i == 0 else f"{backbone}_{operator}_{kind}"
-                variants.append(
-                    Variant(name, f"{backbone}_{operator}", _params(disagreement=f"'{kind}'"), f"{label} ({kind} p)")
-                )
-        else:
-            variants.append(Variant(f"{backbone}_{operator}", f"{backbone}_{operator}", label=label))
+        algo = f"{backbone}_{operator}"
+        choices = OPERATORS[operator].option_choices
+        if not choices:
+            variants.append(Variant(algo, algo, label=label))
+            continue
+        option, values = next(iter(choices.items()))
+        suffix = " p" if option == "disagreement" else ""  # T4's proxies are labelled by the p they estimate
+        for i, value in enumerate(values):
+            params = _params(operator_kwargs=operator_kwargs_param(**{option: value}))
+            variants.append(Variant(algo if i == 0 else f"{algo}_{value}", algo, params, f"{label} ({value}{suffix})"))
     return tuple(variants)
 
 
@@ -205,7 +221,10 @@ def _hopper_ablation(caps: Sequence[int] = (3, 10, 20)) -> tuple[Variant, ...]:
     for cap in caps:
         variants.append(
             Variant(
-                f"sac_t4_cap{cap}", "sac_t4", _params(cap_length=str(cap), disagreement="'paper'"), label=f"SAC-T4 K={cap}"
+                f"sac_t4_cap{cap}",
+                "sac_t4",
+                _params(cap_length=str(cap), operator_kwargs=operator_kwargs_param(disagreement="paper")),
+                label=f"SAC-T4 K={cap}",
             )
         )
         variants.append(Variant(f"sac_pql_cap{cap}", "sac_pql", _params(cap_length=str(cap)), label=f"SAC-PQL K={cap}"))

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import yaml
 
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
+from sb3_t4.operators import TRACE_ARGUMENTS
 from sb3_t4.reporting import hardware, versions
 
 if TYPE_CHECKING:
@@ -58,7 +59,8 @@ __all__ = [
     "write_done",
 ]
 
-TRACE_KEYS = ("operator", "cap_length", "lambda_", "disagreement")
+#: The trace arguments' keys in a YAML entry (``disagreement``: sb3_t4 0.1.0's key for T4's proxy).
+TRACE_KEYS = (*(name for name, _, _ in TRACE_ARGUMENTS), "disagreement")
 DONE = "done.json"
 
 

@@ -52,10 +52,10 @@ def environment_lines(blas_threads: str) -> list[str]:
     import matplotlib
     import torch
 
-    import sb3_t4
+    from sb3_t4.version import __version__
 
     return [
-        f"- sb3_t4 {sb3_t4.__version__}, Python {platform.python_version()}, numpy {np.__version__}, "
+        f"- sb3_t4 {__version__}, Python {platform.python_version()}, numpy {np.__version__}, "
         f"torch {torch.__version__}, gymnasium {gymnasium.__version__}, pandas {pd.__version__}, matplotlib "
         f"{matplotlib.__version__}",
         f"- {platform.platform()}; CPU: {cpu_model()}; {os.cpu_count()} logical cores visible; "

@@ -132,10 +132,9 @@ def register() -> None:
     patch_get_model_path(utils)
     patch_parallel_train_callback(callbacks.ParallelTrainCallback)
     envs.register_envs()  # the DeepMind Control ids (dmc-<domain>-<task>-v0; dm_control is imported only by make)
-    if _register_again not in operators.REGISTRATION_LISTENERS:
-        operators.REGISTRATION_LISTENERS.append(_register_again)
+    operators.OPERATORS.subscribe(_register_again)
 
 
 def _register_again(name: str) -> None:
-    """Called by :func:`sb3_t4.operators.register_operator`: the new operator's zoo algorithms join the zoo."""
+    """Called back by the operator registry: the new operator's zoo algorithms join the zoo."""
     register()

@@ -26,7 +26,8 @@ import yaml
 
 from sb3_t4.algorithms import DQNMultiStep, SACMultiStep, TD3MultiStep
 from sb3_t4.algorithms.base import MultiStepMixin
-from sb3_t4.operators import OPERATORS, RegistryView, TraceOperator, operator_class, operator_options, operator_order
+from sb3_t4.operators import OPERATORS, TraceOperator, operator_class, operator_order
+from sb3_t4.registry import RegistryView
 
 __all__ = [
     "BACKBONES",
@@ -152,8 +153,8 @@ def _derived_dir() -> Path:
 def hyperparams_path(algo: str) -> Path:
     """
     ``hyperparams/<algo>.yml``, the default configuration of a zoo algorithm. An operator registered by
-    the user has no file of its own: its YAML is ``<backbone>_t4.yml`` with the operator replaced (and
-    ``disagreement`` dropped unless the operator takes it), written once to a temporary folder.
+    the user has no file of its own: its YAML is ``<backbone>_t4.yml`` with the operator replaced and T4's
+    ``operator_kwargs`` dropped (the new operator's options take their defaults), written once to a temporary folder.
     """
     if algo not in ZOO_ALGOS:
         raise ValueError(f"Unknown sb3_t4 zoo algorithm {algo!r}: expected one of {sorted(ZOO_ALGOS)}")
@@ -165,11 +166,9 @@ def hyperparams_path(algo: str) -> Path:
     if not derived.is_file():
         with open(hyperparams_dir() / f"{zoo_algo.backbone}_{MAIN_OPERATOR}.yml") as file:
             config = yaml.safe_load(file)
-        options = operator_options(zoo_algo.operator)
         for entry in config.values():
             entry["operator"] = zoo_algo.operator
-            if options is not None and "disagreement" not in options:
-                entry.pop("disagreement", None)
+            entry.pop("operator_kwargs", None)  # the options of the main operator (T4's disagreement)
         with open(derived, "w") as file:
             file.write(f"# derived from {zoo_algo.backbone}_{MAIN_OPERATOR}.yml for the operator {zoo_algo.operator!r}\n")
             yaml.safe_dump(config, file, sort_keys=False)

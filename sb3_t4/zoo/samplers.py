@@ -6,7 +6,7 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
-from sb3_t4.operators import DISAGREEMENTS, operator_class, operator_options
+from sb3_t4.operators import operator_class
 from sb3_t4.zoo.algorithms import ZOO_ALGOS
 
 __all__ = ["CAP_LENGTH_RANGE", "LAMBDA_RANGE", "convert_params", "named", "sample_params", "sample_trace_params"]
@@ -18,16 +18,26 @@ LAMBDA_RANGE = (0.0, 1.0)
 
 def sample_trace_params(trial: Any, operator: str) -> dict[str, Any]:
     """
-    The trace parameters of ``operator`` drawn from an Optuna trial, under their constructor names
-    (so the zoo's converter passes them through unchanged): ``cap_length`` always, ``lambda_`` for
-    the operators whose targets depend on it (``uses_lambda``), ``disagreement`` for those that take it (T4).
+    The trace parameters of ``operator`` drawn from an Optuna trial, as the algorithm's arguments: ``cap_length``
+    always, ``lambda_`` for the operators whose targets depend on it (``uses_lambda``), and ``operator_kwargs`` with
+    each option the operator declares choices for (``option_choices``; T4's ``disagreement``), a categorical.
     """
+    cls = operator_class(operator)
     params: dict[str, Any] = {"cap_length": trial.suggest_int("cap_length", *CAP_LENGTH_RANGE)}
-    if operator_class(operator).uses_lambda:
+    if cls.uses_lambda:
         params["lambda_"] = trial.suggest_float("lambda_", *LAMBDA_RANGE)
-    options = operator_options(operator)
-    if options is not None and "disagreement" in options:
-        params["disagreement"] = trial.suggest_categorical("disagreement", list(DISAGREEMENTS))
+    options = {name: trial.suggest_categorical(name, list(values)) for name, values in cls.option_choices.items()}
+    if options:
+        params["operator_kwargs"] = options
+    return params
+
+
+def _operator_kwargs(params: dict[str, Any], operator: str) -> dict[str, Any]:
+    """A trial's stored parameters with the operator's options (stored under their own names) as ``operator_kwargs``."""
+    params = dict(params)
+    options = {name: params.pop(name) for name in operator_class(operator).option_choices if name in params}
+    if options:
+        params["operator_kwargs"] = options
     return params
 
 
@@ -46,12 +56,14 @@ def sample_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict
 
 def convert_params(sampled_params: dict[str, Any], *, algo: str) -> dict[str, Any]:
     """
-    Converter for ``--trial-id``: a trial's stored parameters to hyperparameters, by the backbone's
-    zoo converter (``cap_length``, ``lambda_`` and ``disagreement`` are stored as such and pass through).
+    Converter for ``--trial-id``: a trial's stored parameters to hyperparameters, by the backbone's zoo converter
+    (``cap_length`` and ``lambda_`` are stored as such and pass through; the operator's options are gathered into
+    ``operator_kwargs``).
     """
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER
 
-    return HYPERPARAMS_CONVERTER[ZOO_ALGOS[algo].backbone](dict(sampled_params))
+    zoo_algo = ZOO_ALGOS[algo]
+    return _operator_kwargs(HYPERPARAMS_CONVERTER[zoo_algo.backbone](dict(sampled_params)), zoo_algo.operator)
 
 
 def named(function: Callable[..., dict[str, Any]], algo: str, kind: str) -> Callable[..., dict[str, Any]]:

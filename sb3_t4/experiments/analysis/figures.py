@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from sb3_t4.experiments.analysis.context import Context
 from sb3_t4.experiments.analysis.loading import TRACE_TAGS
 from sb3_t4.experiments.analysis.scores import STATISTICS
-
-if TYPE_CHECKING:
-    from sb3_t4.experiments.analysis.report import Context
 
 __all__ = [
     "aggregates_figure",

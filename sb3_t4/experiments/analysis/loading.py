@@ -66,9 +66,17 @@ class Run:
         return self.record["algo"].split("_")[0]
 
     @property
+    def operator_kwargs(self) -> dict[str, Any]:
+        """The operator's own options as the run was given them (sb3_t4 0.1.0's ``disagreement`` key included)."""
+        options = dict(self.config.get("operator_kwargs") or {})
+        if "disagreement" in self.config:
+            options.setdefault("disagreement", self.config["disagreement"])
+        return options
+
+    @property
     def disagreement(self) -> str:
         """T4's proxy as the run was given it (``paper`` unless the config says otherwise)."""
-        return str(self.config.get("disagreement", "paper")).strip("'\"")
+        return str(self.operator_kwargs.get("disagreement", "paper")).strip("'\"")
 
 
 def _read_config(path: Path) -> dict[str, Any]:
