@@ -7,8 +7,13 @@ Every run is a tiny Pendulum-v1 run (300 steps, a [16] network): the folders tha
 local backend's layout and the same ``evaluations.npz`` (the zoo is deterministic on CPU with one thread). Faults are
 real: the tests kill the process that runs a run (a Ray worker, a submitit job) and interrupt real drivers.
 
-CI (``-m "not slow"``) runs the layout, retry, failure, tuning and error tests; the interrupted drivers, the driver that
-starts its own Ray instance and tuning on Ray start more processes and are marked slow.
+Clusters of real ``ray start`` nodes (one CPU each, on this machine, with a token file of the test's own) check what a
+local instance cannot: that a run holds its CPU until it ends, that the loss of a worker node costs a retry only, that a
+driver without the cluster's token stops with one line, and that the README's commands make a cluster the driver joins.
+
+CI (``-m "not slow"``) runs the layout, retry, failure, progress-actor, refused-token, tuning and error tests; the
+interrupted drivers, the driver that starts its own Ray instance, tuning on Ray and the two-node clusters start more
+processes and are marked slow.
 """
 
 from __future__ import annotations
@@ -21,10 +26,14 @@ import io
 import json
 import logging
 import re
+import secrets
 import shlex
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -38,7 +47,7 @@ import yaml
 
 from sb3_t4.experiments import EnvBudget, Preset, Variant
 from sb3_t4.experiments.__main__ import main
-from sb3_t4.experiments.backends import BackendError, RayBackend, SlurmBackend, make_backend, parse_slurm_time
+from sb3_t4.experiments.backends import BackendError, RayBackend, SlurmBackend, _key, make_backend, parse_slurm_time
 from sb3_t4.experiments.runner import DONE, RunSpec, plan, run_preset, single_thread_env
 
 STEPS = 600  # three Pendulum episodes: the Monitor counts 200 and 400 steps while the run goes on
@@ -55,6 +64,8 @@ TINY = Preset(
     seeds=(0,),
 )
 GOOD = TINY.select(variants=["sac", "sac_t4"])
+#: The good runs, long enough (six episodes) for the progress actor to be lost and remade while they go on.
+LONG = GOOD.select(steps=1200, eval_freq=600)
 #: The same sac run through the command line's quick preset (the folder differs by its preset only).
 CLI_RUN = [
     "run",
@@ -112,7 +123,7 @@ def assert_same_run(folder: Path, reference: Path, spec: RunSpec) -> None:
     assert layout(folder) == layout(reference), folder
     evaluations = Path("zoo") / spec.variant.algo / f"{spec.env}_1" / "evaluations.npz"
     mine, theirs = np.load(folder / evaluations), np.load(reference / evaluations)
-    assert list(mine["timesteps"]) == [200, 400, 600]
+    assert list(mine["timesteps"]) == list(range(spec.budget.eval_freq, spec.budget.steps + 1, spec.budget.eval_freq))
     for key in ("timesteps", "results", "ep_lengths"):
         np.testing.assert_array_equal(mine[key], theirs[key], err_msg=f"{folder}: {key}")
     record, expected = json.loads((folder / DONE).read_text()), json.loads((reference / DONE).read_text())
@@ -120,9 +131,9 @@ def assert_same_run(folder: Path, reference: Path, spec: RunSpec) -> None:
     assert record["command"] == expected["command"] and "torch" in record["versions"]
 
 
-def zoo_processes(under: Path, algo: str | None = None) -> list[tuple[int, int]]:
-    """(pid, parent pid) of the live zoo processes of ``algo`` (not the broken variant) whose working directory is ``under``
-    or below it."""
+def zoo_processes(under: Path, algo: str | None = None, include_broken: bool = False) -> list[tuple[int, int]]:
+    """(pid, parent pid) of the live zoo processes of ``algo`` (not the broken variant, unless ``include_broken``) whose
+    working directory is ``under`` or below it."""
     found = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -131,7 +142,7 @@ def zoo_processes(under: Path, algo: str | None = None) -> list[tuple[int, int]]
             arguments = (entry / "cmdline").read_bytes().split(b"\0")
             if b"rl_zoo3.train" not in arguments or (algo is not None and algo.encode() not in arguments):
                 continue
-            if any(b"no_such_argument" in argument for argument in arguments):
+            if not include_broken and any(b"no_such_argument" in argument for argument in arguments):
                 continue
             cwd = Path(os.readlink(entry / "cwd"))
             state, parent = (entry / "stat").read_text().rsplit(")", 1)[1].split()[:2]
@@ -239,6 +250,196 @@ def interrupt_then_resume(args: list[str], folder: Path, tmp_path: Path, note: s
     return second.stdout
 
 
+def cli_run(*seeds: int) -> list[str]:
+    """:data:`CLI_RUN` with these seeds."""
+    args = list(CLI_RUN)
+    at = args.index("--seeds")
+    return [*args[: at + 1], *(str(seed) for seed in seeds), *args[at + 2 :]]
+
+
+def most_at_once(spans: list[tuple[float, float]]) -> int:
+    """The most intervals that overlap at one instant (an end and a start at the same instant do not overlap)."""
+    events = sorted([(end, -1) for _, end in spans] + [(start, 1) for start, _ in spans])
+    busiest = running = 0
+    for _, change in events:
+        running += change
+        busiest = max(busiest, running)
+    return busiest
+
+
+def training_spans(log_dir: Path) -> list[tuple[float, float]]:
+    """When each run under ``log_dir`` trained, from its own Monitor file: its ``t_start``, then the end of its last
+    episode."""
+    spans = []
+    for monitor in sorted(log_dir.rglob("0.monitor.csv")):
+        lines = monitor.read_text().splitlines()
+        start = json.loads(lines[0][1:])["t_start"]
+        spans.append((start, start + float(lines[-1].split(",")[2])))
+    return spans
+
+
+class ZooCounter:
+    """The most zoo processes whose working directory is under ``under`` alive at once, sampled in a thread."""
+
+    def __init__(self, under: Path):
+        self.under, self.most, self.done = under, 0, threading.Event()
+        self.thread = threading.Thread(target=self.count, daemon=True)
+        self.thread.start()
+
+    def count(self) -> None:
+        while not self.done.is_set():
+            self.most = max(self.most, len(zoo_processes(self.under, include_broken=True)))
+            time.sleep(0.05)
+
+    def stop(self) -> int:
+        self.done.set()
+        self.thread.join(timeout=10)
+        return self.most
+
+
+def process_table() -> dict[int, tuple[list[str], int]]:
+    """pid -> (arguments, parent pid) of every live process."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            arguments = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
+            state, parent = (entry / "stat").read_text().rsplit(")", 1)[1].split()[:2]
+        except OSError:
+            continue
+        if state != "Z":
+            table[int(entry.name)] = (arguments, int(parent))
+    return table
+
+
+def descendants(roots: set[int], table: dict[int, tuple[list[str], int]]) -> set[int]:
+    """``roots`` and every process under them."""
+    found, grew = set(roots), True
+    while grew:
+        more = {pid for pid, (_, parent) in table.items() if parent in found} - found
+        found |= more
+        grew = bool(more)
+    return found
+
+
+def kill_all(pids: set[int]) -> None:
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def free_ports(count: int) -> list[int]:
+    sockets = [socket.socket() for _ in range(count)]
+    try:
+        for sock in sockets:
+            sock.bind(("127.0.0.1", 0))
+        return [sock.getsockname()[1] for sock in sockets]
+    finally:
+        for sock in sockets:
+            sock.close()
+
+
+def cluster_env(home: Path, **extra: str) -> dict[str, str]:
+    """The environment of a node or a driver of a ``ray start`` cluster: no token but the one given (``home`` stands for
+    the machine's home directory), and multi-node Ray allowed (the module forbids it for its local instance)."""
+    env = {key: value for key, value in ENV.items() if not key.startswith(("RAY_AUTH_", "RAY_ENABLE_WINDOWS_OR_OSX"))}
+    home.mkdir(parents=True, exist_ok=True)
+    return {**env, "HOME": str(home), **extra}
+
+
+class RayNodes:
+    """
+    A Ray cluster of ``ray start`` nodes on this machine, one CPU each, in a short temporary directory of its own (Ray's
+    socket paths have a length limit). :meth:`stop` kills every process of its nodes and nothing else: no ``ray stop``,
+    which would end every Ray instance on the machine, this module's own included.
+    """
+
+    def __init__(self, env: dict[str, str]):
+        self.env = env  # the nodes' (and their drivers') environment unless a start is given another
+        self.temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+        self.port = 0
+        self.raylets: list[int] = []
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def start(self, command: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+        """Run a ``ray start`` command with the options that let several nodes share this machine; the raylet it started
+        is appended to :attr:`raylets` on success."""
+        head = "--head" in command
+        agent, client = free_ports(2)
+        command = [*command, "--num-cpus", "1", "--temp-dir", self.temp, "--disable-usage-stats"]
+        command += ["--dashboard-agent-listen-port", str(agent)]
+        if head:
+            command += ["--include-dashboard", "false", "--ray-client-server-port", str(client)]
+        before = set(self.find_raylets())
+        result = subprocess.run(command, env=env or self.env, capture_output=True, text=True, timeout=240)
+        if result.returncode == 0:
+            (raylet,) = wait_for(lambda: set(self.find_raylets()) - before, "the new raylet", timeout=60)
+            self.raylets.append(raylet)
+        return result
+
+    def head(self) -> None:
+        self.port = free_ports(1)[0]
+        result = self.start(["ray", "start", "--head", "--port", str(self.port)])
+        assert result.returncode == 0, result.stdout + result.stderr
+
+    def worker(self) -> None:
+        result = self.start(["ray", "start", "--address", self.address])
+        assert result.returncode == 0, result.stdout + result.stderr
+
+    def processes(self) -> set[int]:
+        """Every process of these nodes: those naming their directory or their GCS port, and everything under them (this
+        test's own process and its parents excepted)."""
+        table = process_table()
+        mine, pid = set(), os.getpid()
+        while pid > 1 and pid in table:
+            mine.add(pid)
+            pid = table[pid][1]
+
+        def ours(argument: str) -> bool:
+            if self.temp in argument:
+                return True
+            return argument.startswith(("--address=", "--gcs-address=", "--gcs_address=")) and argument.endswith(
+                f":{self.port}"
+            )
+
+        roots = {pid for pid, (arguments, _) in table.items() if pid not in mine and any(map(ours, arguments))}
+        return descendants(roots, table) - mine
+
+    def find_raylets(self) -> list[int]:
+        table = process_table()
+        return [pid for pid in self.processes() if pid in table and table[pid][0][0].endswith("/raylet")]
+
+    def kill_node(self, raylet: int) -> None:
+        """Kill a node: its raylet and every process under it (its workers, their zoo runs, its agents)."""
+        kill_all(descendants({raylet}, process_table()))
+
+    def stop(self) -> None:
+        deadline = time.time() + 30
+        while (left := self.processes()) and time.time() < deadline:
+            kill_all(left)
+            time.sleep(0.5)
+        shutil.rmtree(self.temp, ignore_errors=True)
+        assert not left, left
+
+
+def make_token(path: Path) -> Path:
+    """A token file as ``ray get-auth-token --generate`` writes it: 64 hexadecimal digits, readable by its owner only."""
+    path.write_text(secrets.token_hex(32))
+    path.chmod(0o600)
+    return path
+
+
+def ray_driver(args: list[str], env: dict[str, str], cwd: Path, timeout: float = 900) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
 # ---------------------------------------------------------------------------------- fixtures
 
 
@@ -261,6 +462,20 @@ def ray_address() -> str:
     ray.shutdown()
 
 
+@pytest.fixture
+def cluster(tmp_path: Path) -> RayNodes:
+    """Two ``ray start`` nodes of one CPU each on this machine, sharing the token file ``tmp_path/auth_token`` (the
+    nodes' and the drivers' environment: :attr:`RayNodes.env`)."""
+    token = make_token(tmp_path / "auth_token")
+    nodes = RayNodes(cluster_env(tmp_path / "home", RAY_AUTH_TOKEN_PATH=str(token)))
+    try:
+        nodes.head()
+        nodes.worker()
+        yield nodes
+    finally:
+        nodes.stop()
+
+
 # ---------------------------------------------------------------------------------- Ray
 
 
@@ -268,12 +483,14 @@ def test_ray_runs_like_local_retries_a_lost_worker_and_reports_a_failure(tmp_pat
     scratch = tmp_path / "scratch"
     backend = RayBackend(address=ray_address, cpus_per_run=1, retries=2, scratch_dir=str(scratch), report_interval=1.0)
     log_dir = tmp_path / "ray"
+    counter = ZooCounter(scratch)
     thread, stream, out = in_thread(TINY, log_dir, backend)
     zoo, worker = wait_for(lambda: started(scratch, "sac_t4"), "sac_t4 to run on a Ray worker")
     os.kill(worker, signal.SIGKILL)  # the Ray worker process dies mid-run
     wait_for(lambda: not alive(zoo), "its zoo process to die with it", timeout=30)
     result = finish(thread, out, stream)
     output = stream.getvalue()
+    assert counter.stop() == 2  # three runs on two CPUs: never more zoo processes at once than CPUs
 
     assert sorted(result["finished"]) == sorted(str(spec.folder(log_dir)) for spec in plan(GOOD))
     assert "sac_t4 Pendulum-v1 seed 0: its worker was lost, restarted from scratch" in output
@@ -310,6 +527,162 @@ def test_ray_local_instance_from_the_command_line(tmp_path, local_runs):
     assert "connected to a local Ray instance: 1 node(s), 1 CPU(s)" in result.stdout
     spec = cli_spec()
     assert_same_run(spec.folder(tmp_path / "logs"), spec_of(TINY, "sac").folder(local_runs), spec)
+
+
+def progress_actors() -> set[int]:
+    """The processes of this test process's progress actors (under its local Ray instance)."""
+    table = process_table()
+    return {pid for pid in descendants({os.getpid()}, table) if table[pid][0][0].startswith("ray::_Progress")}
+
+
+def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, ray_address):
+    """The progress actor killed (Ray restarts it), then killed for good (the driver makes a new one) while the runs go
+    on: the runs, their folders and their outcomes are those of the local backend (run meanwhile); no retry, no
+    failure."""
+    scratch, log_dir, reference = tmp_path / "scratch", tmp_path / "ray", tmp_path / "local"
+    local = threading.Thread(target=run_preset, args=(LONG, reference), kwargs={"n_jobs": 2, "stream": io.StringIO()})
+    local.start()
+    backend = RayBackend(address=ray_address, cpus_per_run=1, retries=0, scratch_dir=str(scratch), report_interval=0.5)
+    thread, stream, out = in_thread(LONG, log_dir, backend)
+
+    def training() -> bool:
+        return bool(started(scratch, "sac") or started(scratch, "sac_t4"))
+
+    wait_for(lambda: backend.steps.get(_key(spec_of(LONG, "sac")), 0) > 0, "a report of steps")
+    (first,) = progress_actors()
+    os.kill(first, signal.SIGKILL)
+    (second,) = wait_for(lambda: progress_actors() - {first}, "Ray to restart the progress actor")
+    assert training(), "the runs ended before the progress actor was restarted"
+    ray.kill(ray.get_actor(backend.progress_name), no_restart=True)
+    assert len(wait_for(lambda: progress_actors() - {first, second}, "the driver to recreate the progress actor")) == 1
+    assert training(), "the runs ended before the progress actor was recreated"
+    result = finish(thread, out, stream)
+    local.join(timeout=300)
+    output = stream.getvalue()
+
+    assert sorted(result["finished"]) == sorted(str(spec.folder(log_dir)) for spec in plan(LONG)) and not result["failed"]
+    for spec in plan(LONG):
+        assert_same_run(spec.folder(log_dir), spec.folder(reference), spec)
+        assert (spec.folder(log_dir) / "train.log").read_text().count("$ ") == 1
+    assert "worker was lost" not in output and "FAILED" not in output
+    assert f"runs 2/2 done (0 running, 0 failed), steps {2 * 1200}/{2 * 1200}" in output
+    assert not progress_actors()  # closed with the grid
+
+
+def test_driver_without_the_cluster_token_stops_with_one_line(tmp_path):
+    """A head node with token authentication; drivers with no token or a wrong one: one line on stderr, exit status 2,
+    nothing written."""
+    token = make_token(tmp_path / "auth_token")
+    nodes = RayNodes(cluster_env(tmp_path / "head", RAY_AUTH_TOKEN_PATH=str(token)))
+    try:
+        nodes.head()
+        args = [*CLI_RUN, "--log-dir", str(tmp_path / "logs"), "--backend", "ray", "--address", nodes.address]
+        for env in (cluster_env(tmp_path / "driver"), cluster_env(tmp_path / "driver", RAY_AUTH_TOKEN=secrets.token_hex(32))):
+            result = ray_driver(args, env, tmp_path, timeout=180)
+            error = result.stderr.strip()
+            assert result.returncode == 2, result.stdout + result.stderr
+            assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+            assert f"error: cannot authenticate to the Ray cluster at {nodes.address}: " in error
+            assert "~/.ray/auth_token" in error and "RAY_AUTH_TOKEN_PATH" in error and "RAY_AUTH_MODE=disabled" in error
+            assert not (tmp_path / "logs").exists()
+    finally:
+        nodes.stop()
+
+
+@pytest.mark.slow
+def test_two_nodes_of_one_cpu_never_train_more_than_two_runs_at_once(tmp_path, cluster):
+    log_dir = tmp_path / "logs"
+    args = [*cli_run(0, 1, 2, 3), "--log-dir", str(log_dir), "--backend", "ray", "--address", cluster.address]
+    result = ray_driver(args, cluster.env, tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"connected to the Ray cluster at {cluster.address}: 2 node(s), 2 CPU(s)" in result.stdout
+    assert "runs 4/4 done (0 running, 0 failed)" in result.stdout
+    spans = training_spans(log_dir)
+    assert len(spans) == 4 and len(list(log_dir.rglob(DONE))) == 4
+    assert most_at_once(spans) == 2, spans  # both nodes trained, never more than one run each
+
+
+@pytest.mark.slow
+def test_losing_the_worker_node_costs_its_run_a_retry_only(tmp_path, cluster):
+    scratch, log_dir = tmp_path / "scratch", tmp_path / "logs"
+    args = [*cli_run(0, 1), "--log-dir", str(log_dir), "--backend", "ray", "--address", cluster.address]
+    first = subprocess.Popen(
+        [sys.executable, "-m", "sb3_t4.experiments", *args, "--scratch-dir", str(scratch)],
+        cwd=tmp_path,
+        env=cluster.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        worker = cluster.raylets[1]
+
+        def on_worker() -> int | None:
+            under = descendants({worker}, process_table())
+            return next((pid for pid, _ in zoo_processes(scratch, "sac") if pid in under and started(scratch, "sac")), None)
+
+        zoo = wait_for(on_worker, "a run to train on the worker node", timeout=300)
+        cluster.kill_node(worker)
+        wait_for(lambda: not alive(zoo), "its zoo process to die with its node", timeout=30)
+        output, _ = first.communicate(timeout=900)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 0, output
+    assert re.search(r"sac Pendulum-v1 seed \d: its worker was lost, restarted from scratch on .+ \(attempt 2 of 3\)", output)
+    assert "runs 2/2 done (0 running, 0 failed)" in output
+    for seed in (0, 1):
+        folder = next(log_dir.glob(f"quick/sac/Pendulum-v1/seed_{seed}"))
+        assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1
+
+
+def readme_ray_commands() -> list[str]:
+    """The commands of the README's Ray block (comments and the pip line left out)."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("**Ray.**", 1)[1].split("```bash\n", 1)[1].split("```", 1)[0]
+    return [line.split("#", 1)[0].strip() for line in block.splitlines() if line.startswith(("ray ", "python -m "))]
+
+
+@pytest.mark.slow
+def test_readme_cluster_commands_make_a_cluster_the_driver_joins(tmp_path):
+    """
+    The README's commands, each machine (head, worker, driver) a home directory of its own: the token made on the head
+    node, a worker node refused without it, then a copy of it on the worker and the driver's machine. As written but for
+    HEAD_HOST (127.0.0.1), the port (a free one), the options that let two nodes share this machine (one CPU each, their
+    own temporary directory, no dashboard), and a one-run preset instead of paper.
+    """
+    generate, head, worker, run = readme_ray_commands()
+    assert generate == "ray get-auth-token --generate", generate
+    homes = {name: tmp_path / name for name in ("head", "worker", "driver")}
+    envs = {name: cluster_env(home) for name, home in homes.items()}
+    nodes = RayNodes(envs["head"])
+    nodes.port = free_ports(1)[0]
+
+    def as_here(command: str) -> list[str]:
+        return shlex.split(command.replace("HEAD_HOST", "127.0.0.1").replace("6379", str(nodes.port)))
+
+    try:
+        made = subprocess.run(shlex.split(generate), env=envs["head"], capture_output=True, text=True, timeout=120)
+        assert made.returncode == 0, made.stderr
+        token = homes["head"] / ".ray" / "auth_token"
+        assert token.read_text().strip() == made.stdout.strip() and len(made.stdout.strip()) == 64
+        assert nodes.start(as_here(head)).returncode == 0
+        refused = nodes.start(as_here(worker), envs["worker"])
+        assert refused.returncode != 0 and "token" in (refused.stdout + refused.stderr).lower()
+        for name in ("worker", "driver"):  # scp -p
+            (homes[name] / ".ray").mkdir(mode=0o700)
+            shutil.copy2(token, homes[name] / ".ray" / "auth_token")
+        joined = nodes.start(as_here(worker), envs["worker"])
+        assert joined.returncode == 0, joined.stdout + joined.stderr
+        words = as_here(run)
+        backend = words[words.index("--backend") : words.index("--log-dir")]
+        assert backend == ["--backend", "ray", "--address", nodes.address], backend
+        result = ray_driver([*CLI_RUN, *backend, "--log-dir", str(tmp_path / "logs")], envs["driver"], tmp_path)
+        assert result.returncode == 0, result.stdout + result.stderr
+        assert f"connected to the Ray cluster at {nodes.address}: 2 node(s), 2 CPU(s)" in result.stdout
+        assert "runs 1/1 done (0 running, 0 failed)" in result.stdout
+    finally:
+        nodes.stop()
 
 
 # ---------------------------------------------------------------------------------- Slurm (submitit's local executor)

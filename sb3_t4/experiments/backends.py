@@ -11,8 +11,11 @@ wrote them:
   sends the folder back (a gzipped tar) when the zoo has exited; the driver lays it out under the log dir and writes
   ``done.json``. With ``shared_log_dir`` (a log dir that every node mounts at the same path) the task writes in place.
   A task whose worker process or node dies is retried from scratch by Ray (``retries``); a zoo exiting non-zero is a
-  failed run (its folder, ``train.log`` included, comes back) and is not retried. Tasks report their env steps to a
-  small actor, so that the progress estimate moves while the first runs are still going.
+  failed run (its folder, ``train.log`` included, comes back) and is not retried. A task holds its CPUs from its start
+  to its end: it never waits on Ray (a task blocked in ``ray.get`` lends its CPUs to the next task). Tasks report their
+  env steps to a small actor without waiting for it, so that the progress estimate moves while the first runs are still
+  going; that actor is best effort: Ray restarts it, the driver recreates it, and while it is away only the progress
+  lines stand still.
 - ``slurm``: one job array (one run per array task) on a log dir on the cluster's shared filesystem; the job writes its
   folder in place. A job that ends without a result (its node failed, it was killed) is submitted again (``retries``);
   submitit requeues preempted jobs itself. The executor is injectable (``executor``): the tests pass submitit's local
@@ -43,6 +46,7 @@ import sys
 import tarfile
 import tempfile
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -223,6 +227,53 @@ def _check_address(address: str | None) -> tuple[str, int] | None:
     return match["host"].strip("[]"), int(match["port"])
 
 
+#: What to do when the cluster refuses this driver's token (or its lack of one).
+_TOKEN_FIX = (
+    "give this machine the cluster's token (a copy of the head node's ~/.ray/auth_token, the file RAY_AUTH_TOKEN_PATH "
+    "names, or RAY_AUTH_TOKEN), or set RAY_AUTH_MODE=disabled here if the cluster runs without token authentication "
+    "(README, On a cluster)"
+)
+
+
+class _HeldStderr:
+    """
+    Holds back what is written to file descriptor 2 inside its block (Ray's C++ core logs there before it is connected)
+    and writes it out at the end, unless :meth:`drop` was called (a failed connection says it in one line instead).
+    With ``hold`` false it does nothing: a new local instance starts processes that would keep the held descriptor.
+    """
+
+    def __init__(self, hold: bool = True):
+        self.hold, self.keep = hold, True
+
+    def drop(self) -> None:
+        self.keep = False
+
+    def __enter__(self) -> _HeldStderr:
+        if self.hold:
+            sys.stderr.flush()
+            self.saved, self.held = os.dup(2), tempfile.TemporaryFile()
+            os.dup2(self.held.fileno(), 2)
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        if not self.hold:
+            return
+        sys.stderr.flush()
+        os.dup2(self.saved, 2)
+        os.close(self.saved)
+        with self.held:
+            self.held.seek(0)
+            text = self.held.read().decode(errors="replace")
+        if self.keep and text:
+            sys.stderr.write(text)
+            sys.stderr.flush()
+
+
+def _first_sentence(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return (text.split(". ", 1)[0].rstrip(".") if text else type(error).__name__)[:300]
+
+
 def connect_ray(address: str | None, num_cpus: int, say: Callable[[str], None]) -> bool:
     """
     Connect this process to Ray: the cluster at ``address`` (``auto``, ``HOST:PORT``, ``ray://HOST:PORT``), or, without
@@ -230,7 +281,8 @@ def connect_ray(address: str | None, num_cpus: int, say: Callable[[str], None]) 
     in this process is used as it is.
 
     :return: whether this call started the connection (and :func:`ray.shutdown` should end it)
-    :raises BackendError: Ray is missing, or the cluster cannot be reached
+    :raises BackendError: Ray is missing, or the cluster cannot be reached or refuses this driver's token (one line
+        saying what to do)
     """
     target = _check_address(address)
     if address is None:
@@ -248,15 +300,26 @@ def connect_ray(address: str | None, num_cpus: int, say: Callable[[str], None]) 
     if ray.is_initialized():
         return False
     options: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
-    try:
-        if address is None:
-            # "local": a new instance even where a `ray start` cluster runs on this machine
-            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, **options)
-        else:
-            ray.init(address=address, **options)
-    except (ConnectionError, RuntimeError, ValueError, TimeoutError) as error:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise BackendError(f"cannot connect to the Ray cluster at {address}: {first}") from None
+    refused = getattr(ray.exceptions, "AuthenticationError", ())  # the Ray versions with token authentication
+    with _HeldStderr(hold=address is not None) as stderr:
+        try:
+            if address is None:
+                # "local": a new instance even where a `ray start` cluster runs on this machine
+                ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, **options)
+            else:
+                ray.init(address=address, **options)
+        except refused as error:
+            stderr.drop()
+            raise BackendError(
+                f"cannot authenticate to the Ray cluster at {address}: {_first_sentence(error)}: {_TOKEN_FIX}"
+            ) from None
+        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as error:
+            stderr.drop()
+            raise BackendError(
+                f"cannot connect to the Ray cluster at {address}: {_first_sentence(error)}: check that its head node "
+                "runs (`ray status` there) and that --address is the address `ray start --head` printed "
+                "(README, On a cluster)"
+            ) from None
     resources = ray.cluster_resources()
     nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
     where = "a local Ray instance" if address is None else f"the Ray cluster at {address}"
@@ -265,22 +328,33 @@ def connect_ray(address: str | None, num_cpus: int, say: Callable[[str], None]) 
 
 
 class _Progress:
-    """The Ray actor that the tasks report to: per run, how many times it started, where, and its env steps."""
+    """
+    The Ray actor that the tasks report to: per run, each attempt that reported (a task's own random id), its host and
+    its env steps. It may restart or be recreated empty: every report carries all of it again, and the driver keeps
+    what it has seen.
+    """
 
     def __init__(self) -> None:
-        self.runs: dict[str, list[Any]] = {}
+        self.runs: dict[str, dict[str, tuple[str, int]]] = {}
 
-    def start(self, key: str, host: str) -> int:
-        attempts = self.runs.get(key, [0])[0] + 1
-        self.runs[key] = [attempts, 0, host]
-        return attempts
+    def report(self, key: str, attempt: str, host: str, steps: int) -> None:
+        self.runs.setdefault(key, {})[attempt] = (host, steps)
 
-    def report(self, key: str, steps: int) -> None:
-        if key in self.runs:
-            self.runs[key][1] = steps
+    def snapshot(self) -> dict[str, dict[str, tuple[str, int]]]:
+        return {key: dict(attempts) for key, attempts in self.runs.items()}
 
-    def snapshot(self) -> dict[str, tuple[int, int, str]]:
-        return {key: (attempts, steps, host) for key, (attempts, steps, host) in self.runs.items()}
+
+def _report(progress: str, key: str, attempt: str, host: str, steps: int) -> None:
+    """
+    Send a report to the progress actor named ``progress`` and go on at once: the reply is not awaited (a task waiting
+    on Ray lends its CPUs to another task), and an actor that is restarting or gone costs this report only.
+    """
+    import ray
+
+    try:
+        ray.get_actor(progress).report.remote(key, attempt, host, steps)
+    except Exception:  # no actor by that name now (recreated by the driver's next poll), or Ray shutting down
+        pass
 
 
 def _pack(folder: Path) -> bytes:
@@ -325,22 +399,21 @@ def _ray_run(
     spec: RunSpec,
     target: str | None,
     extra_env: dict[str, str],
-    progress: Any,
+    progress: str,
     scratch_dir: str | None,
     report_interval: float,
 ) -> tuple[RunResult, bytes | None]:
     """
     One run as a Ray task: in ``target`` (a shared log dir; ``done.json`` written there) or in a scratch folder whose
-    content is returned packed (the driver lays it out and writes ``done.json``).
+    content is returned packed (the driver lays it out and writes ``done.json``). Its env steps go to the progress actor
+    named ``progress``; nothing here waits on Ray, so the task keeps its CPUs until the run has ended.
     """
-    import ray
-
-    key = _key(spec)
-    ray.get(progress.start.remote(key, platform.node()))
+    key, attempt, host = _key(spec), uuid.uuid4().hex, platform.node()
 
     def report(steps: int) -> None:
-        progress.report.remote(key, steps)
+        _report(progress, key, attempt, host, steps)
 
+    report(0)
     if target is not None:
         return execute_run(spec, Path(target), extra_env, report, report_interval, write=True), None
     root = Path(scratch_dir) if scratch_dir else Path(tempfile.gettempdir())
@@ -371,7 +444,8 @@ def _error_line(error: BaseException) -> str:
 
 class RayBackend(Backend):
     """
-    One Ray task per run.
+    One Ray task per run, reserving ``cpus_per_run`` CPUs for its whole length; a named progress actor gathers the env
+    steps of the running runs (best effort: asked without blocking, recreated when it is gone).
 
     :param address: the cluster (``auto``, ``HOST:PORT``, ``ray://HOST:PORT``); None starts a local instance with
         ``n_jobs`` CPUs
@@ -381,6 +455,7 @@ class RayBackend(Backend):
     :param shared_log_dir: the log dir is on a filesystem every node mounts at the same path: tasks write in place
     :param scratch_dir: where the tasks' scratch folders go on the worker nodes (default: their temporary directory)
     :param report_interval: seconds between two step reports of a task
+    :param progress_timeout: seconds after which an unanswered progress request is given up (and asked again)
     """
 
     name = "ray"
@@ -396,6 +471,7 @@ class RayBackend(Backend):
         shared_log_dir: bool = False,
         scratch_dir: str | None = None,
         report_interval: float = 5.0,
+        progress_timeout: float = 30.0,
     ):
         if not isinstance(cpus_per_run, int) or cpus_per_run < 1:
             raise BackendError(f"--cpus-per-run must be an integer of at least 1, got {cpus_per_run!r}")
@@ -409,11 +485,16 @@ class RayBackend(Backend):
         _check_installed("ray", "ray")
         self.address, self.n_jobs, self.cpus_per_run, self.retries = address, n_jobs, cpus_per_run, retries
         self.shared_log_dir, self.scratch_dir, self.report_interval = shared_log_dir, scratch_dir, report_interval
+        self.progress_timeout = progress_timeout
         self.refs: dict[Any, RunSpec] = {}
-        self.attempts: dict[str, int] = {}
-        self.snapshot: dict[str, tuple[int, int, str]] = {}
+        #: per run key, the attempts seen (in the order they appeared) with their host
+        self.attempts: dict[str, dict[str, str]] = {}
+        #: per run key, the env steps of its latest attempt, as last reported
+        self.steps: dict[str, int] = {}
         self.owns_ray = False
+        self.progress_name = f"sb3_t4_progress_{uuid.uuid4().hex[:12]}"
         self.progress: Any = None
+        self.asked: tuple[Any, float] | None = None
 
     def describe(self) -> str:
         where = f"a local Ray instance ({self.n_jobs} CPUs)" if self.address is None else f"the Ray cluster at {self.address}"
@@ -429,31 +510,77 @@ class RayBackend(Backend):
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < self.cpus_per_run:
             say(f"warning: the cluster has {cpus:g} CPU(s) now, fewer than --cpus-per-run {self.cpus_per_run}")
-        self.progress = ray.remote(num_cpus=0)(_Progress).remote()
+        self._progress_actor()
         self.task = ray.remote(_ray_run).options(num_cpus=self.cpus_per_run, max_retries=self.retries, retry_exceptions=False)
+
+    def _progress_actor(self) -> Any:
+        """The progress actor: the one under its name (alive or restarting), or a new one where it is gone."""
+        import ray
+
+        actor = ray.remote(_Progress).options(
+            name=self.progress_name, get_if_exists=True, num_cpus=0, max_restarts=-1, max_task_retries=0
+        )
+        self.progress = actor.remote()
+        return self.progress
 
     def submit(self, specs: Sequence[RunSpec]) -> None:
         for spec in specs:
             target = str(spec.folder(self.log_dir)) if self.shared_log_dir else None
-            ref = self.task.remote(spec, target, self.extra_env, self.progress, self.scratch_dir, self.report_interval)
+            ref = self.task.remote(spec, target, self.extra_env, self.progress_name, self.scratch_dir, self.report_interval)
             self.refs[ref] = spec
 
+    def _ask_progress(self) -> None:
+        try:
+            self.asked = (self.progress.snapshot.remote(), time.time())
+        except Exception:  # the handle cannot take calls: ask a new one next poll
+            self.asked, self.progress = None, None
+
     def _refresh(self) -> None:
+        """Take the progress actor's answer if it has come (never waiting for it), and ask again. An actor that is away
+        (restarting, dead, unreachable) means no progress this poll, never an error."""
         import ray
 
-        try:
-            self.snapshot = ray.get(self.progress.snapshot.remote(), timeout=30)
-        except ray.exceptions.GetTimeoutError:
+        if self.progress is None:
+            try:
+                self._progress_actor()
+            except Exception:  # the cluster cannot create it now: no progress this poll
+                return
+        if self.asked is None:
+            self._ask_progress()
             return
+        ref, since = self.asked
+        ready, _ = ray.wait([ref], timeout=0)
+        if not ready:
+            if time.time() - since > self.progress_timeout:
+                self.asked, self.progress = None, None
+            return
+        self.asked = None
+        try:
+            snapshot = ray.get(ref)
+        except Exception:  # ActorUnavailableError, ActorDiedError, ...: the actor under its name, or a new one
+            self.progress = None
+            return
+        self._ask_progress()
+        self._merge(snapshot)
+
+    def _merge(self, snapshot: dict[str, dict[str, tuple[str, int]]]) -> None:
         outstanding = {_key(spec): spec for spec in self.refs.values()}
-        for key, (attempts, _, host) in self.snapshot.items():
-            if key in outstanding and attempts > self.attempts.get(key, 0):
-                if attempts > 1:
+        for key, reports in snapshot.items():
+            if key not in outstanding:
+                continue
+            seen = self.attempts.setdefault(key, {})
+            for attempt, (host, _) in reports.items():
+                if attempt in seen:
+                    continue
+                seen[attempt] = host
+                if len(seen) > 1:
                     self.say(
                         f"{_run_name(outstanding[key])}: its worker was lost, restarted from scratch on {host} "
-                        f"(attempt {attempts} of {self.retries + 1})"
+                        f"(attempt {len(seen)} of {self.retries + 1})"
                     )
-                self.attempts[key] = attempts
+            latest = next(reversed(seen))
+            if latest in reports:
+                self.steps[key] = reports[latest][1]
 
     def poll(self) -> list[Outcome]:
         import ray
@@ -469,7 +596,7 @@ class RayBackend(Backend):
             try:
                 result, archive = ray.get(ref)
             except ray.exceptions.RayError as error:
-                attempts = self.snapshot.get(_key(spec), (0,))[0]
+                attempts = len(self.attempts.get(_key(spec), ()))
                 outcomes.append(Outcome(spec, False, f"FAILED ({_error_line(error)}; {attempts} attempt(s))", 0.0))
                 continue
             if archive is not None:
@@ -481,7 +608,7 @@ class RayBackend(Backend):
 
     def running(self) -> dict[RunSpec, int]:
         outstanding = {_key(spec): spec for spec in self.refs.values()}
-        return {outstanding[key]: steps for key, (_, steps, _) in self.snapshot.items() if key in outstanding}
+        return {outstanding[key]: steps for key, steps in self.steps.items() if key in outstanding}
 
     def cancel(self) -> None:
         import ray
@@ -498,12 +625,11 @@ class RayBackend(Backend):
 
         if not ray.is_initialized():
             return
-        if self.progress is not None:
-            try:
-                ray.kill(self.progress)
-            except Exception:
-                pass
-            self.progress = None
+        try:
+            ray.kill(ray.get_actor(self.progress_name))
+        except Exception:  # gone already
+            pass
+        self.progress, self.asked = None, None
         if self.owns_ray:
             ray.shutdown()
             self.owns_ray = False
