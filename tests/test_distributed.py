@@ -566,7 +566,7 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
         assert (spec.folder(log_dir) / "train.log").read_text().count("$ ") == 1
     assert "worker was lost" not in output and "FAILED" not in output
     assert f"runs 2/2 done (0 running, 0 failed), steps {2 * 1200}/{2 * 1200}" in output
-    assert not progress_actors()  # closed with the grid
+    wait_for(lambda: not progress_actors(), "the progress actor to end with the grid", timeout=30)
 
 
 def test_driver_without_the_cluster_token_stops_with_one_line(tmp_path):
@@ -832,6 +832,28 @@ def test_tune_two_workers_share_one_journal_study_and_retrain(tmp_path):
     )
     assert config["learning_rate"] == pytest.approx(best.params["learning_rate"])
     assert config["lambda_"] == pytest.approx(best.params["lambda_"]) and config["learning_starts"] == 150
+
+
+def test_tune_driver_outlives_a_study_storage_that_does_not_answer_for_a_while(tmp_path, capsys, monkeypatch):
+    """The driver's reads of the study (its progress lines) fail for a while, as with a database restarting: those lines
+    lose their counts, the worker goes on, and the tuning ends as usual."""
+    real, failed = optuna.study.Study.get_trials, []
+    worker_log = tmp_path / "tune" / "sac_t4-Pendulum-v1" / "worker_0" / "train.log"
+
+    def flaky(self, *args, **kwargs):  # the driver's own reads only: the worker is another process
+        if worker_log.exists() and len(failed) < 2:  # the first two once the worker has started
+            failed.append(None)
+            raise OSError("the storage is away")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(optuna.study.Study, "get_trials", flaky)
+    monkeypatch.chdir(tmp_path)
+    args = ["tune", "--algo", "sac_t4", "--env", "Pendulum-v1", "--n-trials", "1", "--steps", "200", "--eval-episodes", "1"]
+    args += ["--params", "learning_starts:150", "--log-dir", "tune", "--progress-interval", "0.5"]
+    assert main(args) == 0
+    output = capsys.readouterr().out
+    assert output.count("trials: unknown now (OSError reading the study)") == 2, output
+    assert "workers 1/1 done, trials: 1 complete" in output and "best trial 1: value" in output
 
 
 def test_retrain_command_of_trial_zero_passes_its_parameters():

@@ -310,6 +310,15 @@ def _format_counts(counts: dict[str, int]) -> str:
     return ", ".join(f"{counts.get(name, 0)} {name.lower()}" for name in names)
 
 
+def _progress_counts(study: Any) -> str:
+    """The trial counts of a progress line, best effort: a storage that does not answer now (a database restarting, a
+    shared filesystem away) costs this line its counts, never the workers."""
+    try:
+        return _format_counts(_counts(study))
+    except Exception as error:
+        return f"unknown now ({type(error).__name__} reading the study)"
+
+
 def tune(args: argparse.Namespace, stream: Any = None) -> int:
     """Run the ``tune`` subcommand (see the module docstring); 0 when every worker succeeded and a trial completed."""
     stream = stream or sys.stdout
@@ -350,7 +359,7 @@ def tune(args: argparse.Namespace, stream: Any = None) -> int:
                 last = now
                 running = sum(code is None for code in codes)
                 say(
-                    f"workers {len(codes) - running}/{len(codes)} done, trials: {_format_counts(_counts(study))}, "
+                    f"workers {len(codes) - running}/{len(codes)} done, trials: {_progress_counts(study)}, "
                     f"elapsed {time.strftime('%H:%M:%S', time.gmtime(now - start))}"
                 )
             if finished:
