@@ -591,6 +591,7 @@ def test_driver_without_the_cluster_token_stops_with_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_two_nodes_of_one_cpu_never_train_more_than_two_runs_at_once(tmp_path, cluster):
+    """Four runs on two nodes of one CPU: by the runs' own Monitor times, two train at once and never more."""
     log_dir = tmp_path / "logs"
     args = [*cli_run(0, 1, 2, 3), "--log-dir", str(log_dir), "--backend", "ray", "--address", cluster.address]
     result = ray_driver(args, cluster.env, tmp_path)
@@ -604,6 +605,8 @@ def test_two_nodes_of_one_cpu_never_train_more_than_two_runs_at_once(tmp_path, c
 
 @pytest.mark.slow
 def test_losing_the_worker_node_costs_its_run_a_retry_only(tmp_path, cluster):
+    """The worker node killed (its raylet and everything under it) while a run trains there: Ray runs it again on the
+    head node, and the driver ends with every run finished and exit status 0."""
     scratch, log_dir = tmp_path / "scratch", tmp_path / "logs"
     args = [*cli_run(0, 1), "--log-dir", str(log_dir), "--backend", "ray", "--address", cluster.address]
     first = subprocess.Popen(
@@ -618,8 +621,15 @@ def test_losing_the_worker_node_costs_its_run_a_retry_only(tmp_path, cluster):
         worker = cluster.raylets[1]
 
         def on_worker() -> int | None:
+            """A zoo process under the worker node's raylet, once its run is under way."""
             under = descendants({worker}, process_table())
-            return next((pid for pid, _ in zoo_processes(scratch, "sac") if pid in under and started(scratch, "sac")), None)
+            for pid, _ in zoo_processes(scratch, "sac"):
+                try:
+                    if pid in under and list(Path(os.readlink(f"/proc/{pid}/cwd")).glob("zoo/sac/*_1/0.monitor.csv")):
+                        return pid
+                except OSError:
+                    continue
+            return None
 
         zoo = wait_for(on_worker, "a run to train on the worker node", timeout=300)
         cluster.kill_node(worker)
