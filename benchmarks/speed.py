@@ -127,14 +127,14 @@ def make_model(algo: str, key: str, env_id: str, batch_size: int, args: argparse
         return backbone("MlpPolicy", env, **fused)
     if key == "sb3_nstep5":
         return backbone("MlpPolicy", env, n_steps=args.cap_length, **fused)
-    operator, disagreement = ("t4", "coupling") if key == "t4_coupling" else (key, "paper")
+    operator, options = ("t4", {"disagreement": "coupling"}) if key == "t4_coupling" else (key, {})
     return multistep(
         "MlpPolicy",
         env,
         operator=operator,
         cap_length=args.cap_length,
         lambda_=args.lambda_,
-        disagreement=disagreement,
+        operator_kwargs=options,
         **common,
     )
 

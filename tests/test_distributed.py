@@ -47,8 +47,10 @@ import yaml
 
 from sb3_t4.experiments import EnvBudget, Preset, Variant
 from sb3_t4.experiments.__main__ import main
-from sb3_t4.experiments.backends import BackendError, RayBackend, SlurmBackend, _key, make_backend, parse_slurm_time
-from sb3_t4.experiments.runner import DONE, RunSpec, plan, run_preset, single_thread_env
+from sb3_t4.experiments.backends import BackendError, RayBackend, SlurmBackend, make_backend, parse_slurm_time
+from sb3_t4.experiments.backends.core import run_key
+from sb3_t4.experiments.grid import run_preset
+from sb3_t4.experiments.runner import DONE, RunSpec, plan, single_thread_env
 
 STEPS = 600  # three Pendulum episodes: the Monitor counts 200 and 400 steps while the run goes on
 TINY_PARAMS = (("policy_kwargs", "dict(net_arch=[16])"), ("learning_starts", "100"), ("buffer_size", "1000"))
@@ -548,7 +550,7 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
     def training() -> bool:
         return bool(started(scratch, "sac") or started(scratch, "sac_t4"))
 
-    wait_for(lambda: backend.steps.get(_key(spec_of(LONG, "sac")), 0) > 0, "a report of steps")
+    wait_for(lambda: backend.steps.get(run_key(spec_of(LONG, "sac")), 0) > 0, "a report of steps")
     (first,) = progress_actors()
     os.kill(first, signal.SIGKILL)
     (second,) = wait_for(lambda: progress_actors() - {first}, "Ray to restart the progress actor")

@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
         return 0
     if args.command == "run":
-        from sb3_t4.experiments.runner import run_preset
+        from sb3_t4.experiments.grid import run_preset
 
         preset = get_preset(args.preset).select(
             variants=args.variants,

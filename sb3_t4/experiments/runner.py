@@ -15,8 +15,9 @@ or failed run) is deleted and the run restarts from scratch. Workers are plain s
 ``OMP_NUM_THREADS=1`` (and ``MKL_NUM_THREADS=1``): small MLPs run fastest on one thread, and several threads per
 process on a shared CPU slow training down by an order of magnitude.
 
-Where the runs execute is a backend (:mod:`sb3_t4.experiments.backends`): this machine's process pool (the default),
-Ray tasks or a Slurm job array. Every backend executes a run the same way (:func:`prepare_folder`, the zoo command of
+Where the runs execute is a backend (:mod:`sb3_t4.experiments.backends`, driven by
+:func:`sb3_t4.experiments.grid.run_preset`): this machine's process pool (the default), Ray tasks or a Slurm job array.
+Every backend executes a run the same way (:func:`prepare_folder`, the zoo command of
 :meth:`RunSpec.command` with one thread, :func:`done_record` and :func:`write_done` on success; :func:`execute_run`
 does all of it where a remote worker runs it), so the folders and ``analyze`` cannot tell the backends apart.
 """
@@ -34,7 +35,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO
+from typing import Any, TextIO
 
 import yaml
 
@@ -42,19 +43,17 @@ from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
 from sb3_t4.operators import TRACE_ARGUMENTS
 from sb3_t4.reporting import hardware, versions
 
-if TYPE_CHECKING:
-    from sb3_t4.experiments.backends import Backend
-
 __all__ = [
+    "Job",
     "RunResult",
     "RunSpec",
     "baseline_config",
     "done_record",
     "execute_run",
     "is_zoo_baseline",
+    "parent_death_kill",
     "plan",
     "prepare_folder",
-    "run_preset",
     "versions",
     "write_done",
 ]
@@ -213,7 +212,7 @@ def single_thread_env(**extra: str) -> dict[str, str]:
     return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONWARNINGS="ignore", **extra)
 
 
-def _die_with_parent() -> Callable[[], None] | None:
+def parent_death_kill() -> Callable[[], None] | None:
     """
     A ``preexec_fn`` that makes the child receive SIGKILL when the thread that started it dies (Linux's
     ``PR_SET_PDEATHSIG``), or None where that is unavailable. Remote workers start the zoo with it, so that a worker
@@ -240,7 +239,7 @@ def _die_with_parent() -> Callable[[], None] | None:
     return preexec
 
 
-class _Job:
+class Job:
     def __init__(self, spec: RunSpec, folder: Path, extra_env: dict[str, str], die_with_parent: bool = False):
         self.spec, self.folder = spec, folder
         prepare_folder(spec, folder)
@@ -258,7 +257,7 @@ class _Job:
             stdout=self.log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            preexec_fn=_die_with_parent() if die_with_parent else None,
+            preexec_fn=parent_death_kill() if die_with_parent else None,
         )
 
     def finish(self, write: bool = True) -> bool:
@@ -312,7 +311,7 @@ def execute_run(
     :param report: called about every ``report_interval`` seconds with the run's env steps so far (the Monitor CSV)
     :return: the exit status, whether the run succeeded, its wall time, the host and the ``done.json`` record
     """
-    job = _Job(spec, folder, extra_env or {}, die_with_parent=True)
+    job = Job(spec, folder, extra_env or {}, die_with_parent=True)
     last = time.time()
     try:
         while job.process.poll() is None:
@@ -331,98 +330,3 @@ def execute_run(
         host=platform.node(),
         record=job.record,
     )
-
-
-def _format_time(seconds: float) -> str:
-    seconds = max(0, round(seconds))
-    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
-def run_preset(
-    preset: Preset,
-    log_dir: str | Path = "logs/benchmark",
-    n_jobs: int = 1,
-    progress_interval: float = 15.0,
-    stream: TextIO | None = None,
-    dry_run: bool = False,
-    extra_env: dict[str, str] | None = None,
-    backend: Backend | None = None,
-) -> dict[str, list[str]]:
-    """
-    Run every (variant, env, seed) of ``preset`` not finished yet, on ``backend`` (default: ``n_jobs`` local processes).
-
-    :param log_dir: root of the run folders (see the module docstring for the layout)
-    :param n_jobs: parallel worker processes of the default local backend
-    :param progress_interval: seconds between two progress lines (runs done, steps, elapsed, estimated time left)
-    :param stream: where progress goes (default ``sys.stdout``)
-    :param dry_run: only print the plan (the zoo commands) and what would be skipped
-    :param extra_env: environment variables added to every zoo process
-    :param backend: where the runs execute (:mod:`sb3_t4.experiments.backends`: local, Ray or Slurm)
-    :return: ``{"skipped": [...], "finished": [...], "failed": [...]}`` (run folders)
-    """
-    from sb3_t4.experiments.backends import LocalBackend
-
-    stream = stream or sys.stdout
-    log_dir = Path(log_dir)
-    backend = backend if backend is not None else LocalBackend(n_jobs)
-    specs = plan(preset)
-    result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": []}
-    todo = []
-    for spec in specs:
-        folder = spec.folder(log_dir)
-        if is_done(folder, spec):
-            result["skipped"].append(str(folder))
-        else:
-            todo.append(spec)
-    total_steps = sum(spec.budget.steps for spec in todo)
-    print(
-        f"[benchmark] preset {preset.name}: {len(specs)} runs, {len(result['skipped'])} finished before (skipped), "
-        f"{len(todo)} to run ({total_steps} env steps) with {backend.describe()} in {log_dir}",
-        file=stream,
-        flush=True,
-    )
-    if dry_run:
-        for spec in todo:
-            print("  " + " ".join(spec.command(spec.folder(log_dir))[1:]), file=stream)
-        return result
-    if not todo:
-        return result
-
-    def say(text: str) -> None:
-        print(f"[benchmark] {text}", file=stream, flush=True)
-
-    backend.open(log_dir, extra_env or {}, say)
-    done_steps, start, last = 0, time.time(), 0.0
-    try:
-        backend.submit(todo)
-        while True:
-            for outcome in backend.poll():
-                done_steps += outcome.spec.budget.steps
-                result["finished" if outcome.ok else "failed"].append(str(outcome.spec.folder(log_dir)))
-                say(
-                    f"{outcome.spec.variant.name} {outcome.spec.env} seed {outcome.spec.seed}: {outcome.status} "
-                    f"in {_format_time(outcome.seconds)}"
-                )
-            n_done = len(result["finished"]) + len(result["failed"])
-            now = time.time()
-            if now - last >= progress_interval or n_done == len(todo):
-                last = now
-                running = backend.running()
-                current = done_steps + sum(min(steps, spec.budget.steps) for spec, steps in running.items())
-                elapsed = now - start
-                left = (total_steps - current) * elapsed / current if current > 0 else float("nan")
-                say(
-                    f"runs {n_done}/{len(todo)} done ({len(running)} running, {len(result['failed'])} failed), "
-                    f"steps {current}/{total_steps} ({100 * current / max(total_steps, 1):.0f}%), "
-                    f"elapsed {_format_time(elapsed)}, left ~{_format_time(left) if left == left else '?'}"
-                )
-            if n_done == len(todo):
-                break
-            time.sleep(backend.poll_interval)
-    except KeyboardInterrupt:
-        say(f"interrupted: {backend.stop_note} (their runs restart cleanly next time)")
-        backend.cancel()
-        raise
-    finally:
-        backend.close()
-    return result

@@ -1,0 +1,54 @@
+"""
+The ``local`` backend: ``--n-jobs`` zoo subprocesses at a time on this machine, each writing its run folder in place.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+from sb3_t4.experiments.backends.core import Backend, BackendError, Outcome
+from sb3_t4.experiments.runner import Job, RunSpec, monitor_steps
+
+__all__ = ["LocalBackend"]
+
+
+class LocalBackend(Backend):
+    """``n_jobs`` zoo subprocesses at a time on this machine, each writing its run folder in place."""
+
+    name = "local"
+
+    def __init__(self, n_jobs: int = 1):
+        if n_jobs < 1:
+            raise BackendError(f"--n-jobs must be at least 1, got {n_jobs}")
+        self.n_jobs = n_jobs
+        self.queue: list[RunSpec] = []
+        self.jobs: list[Job] = []
+
+    def describe(self) -> str:
+        return f"{self.n_jobs} worker(s)"
+
+    def submit(self, specs: Sequence[RunSpec]) -> None:
+        self.queue = list(specs)
+
+    def poll(self) -> list[Outcome]:
+        while self.queue and len(self.jobs) < self.n_jobs:
+            spec = self.queue.pop(0)
+            self.jobs.append(Job(spec, spec.folder(self.log_dir), self.extra_env))
+        outcomes = []
+        for job in list(self.jobs):
+            if job.process.poll() is None:
+                continue
+            self.jobs.remove(job)
+            ok = job.finish()
+            status = "done" if ok else f"FAILED (exit {job.process.returncode}, see {job.folder / 'train.log'})"
+            outcomes.append(Outcome(job.spec, ok, status, time.time() - job.start))
+        return outcomes
+
+    def running(self) -> dict[RunSpec, int]:
+        return {job.spec: monitor_steps(job.folder, job.spec) for job in self.jobs}
+
+    def cancel(self) -> None:
+        for job in self.jobs:
+            job.stop()
+        self.jobs, self.queue = [], []

@@ -1,0 +1,111 @@
+"""
+The grid driver: every (variant, env, seed) of a preset not finished yet, run on a backend (:mod:`.backends`), with
+progress lines (runs done, env steps, elapsed and estimated time left). The runs themselves, their folders and their
+resumption are :mod:`.runner`'s.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import TextIO
+
+from sb3_t4.experiments.backends import Backend, LocalBackend
+from sb3_t4.experiments.presets import Preset
+from sb3_t4.experiments.runner import is_done, plan
+
+__all__ = ["run_preset"]
+
+
+def _format_time(seconds: float) -> str:
+    seconds = max(0, round(seconds))
+    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def run_preset(
+    preset: Preset,
+    log_dir: str | Path = "logs/benchmark",
+    n_jobs: int = 1,
+    progress_interval: float = 15.0,
+    stream: TextIO | None = None,
+    dry_run: bool = False,
+    extra_env: dict[str, str] | None = None,
+    backend: Backend | None = None,
+) -> dict[str, list[str]]:
+    """
+    Run every (variant, env, seed) of ``preset`` not finished yet, on ``backend`` (default: ``n_jobs`` local processes).
+
+    :param log_dir: root of the run folders (see the module docstring for the layout)
+    :param n_jobs: parallel worker processes of the default local backend
+    :param progress_interval: seconds between two progress lines (runs done, steps, elapsed, estimated time left)
+    :param stream: where progress goes (default ``sys.stdout``)
+    :param dry_run: only print the plan (the zoo commands) and what would be skipped
+    :param extra_env: environment variables added to every zoo process
+    :param backend: where the runs execute (:mod:`sb3_t4.experiments.backends`: local, Ray or Slurm)
+    :return: ``{"skipped": [...], "finished": [...], "failed": [...]}`` (run folders)
+    """
+    stream = stream or sys.stdout
+    log_dir = Path(log_dir)
+    backend = backend if backend is not None else LocalBackend(n_jobs)
+    specs = plan(preset)
+    result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": []}
+    todo = []
+    for spec in specs:
+        folder = spec.folder(log_dir)
+        if is_done(folder, spec):
+            result["skipped"].append(str(folder))
+        else:
+            todo.append(spec)
+    total_steps = sum(spec.budget.steps for spec in todo)
+    print(
+        f"[benchmark] preset {preset.name}: {len(specs)} runs, {len(result['skipped'])} finished before (skipped), "
+        f"{len(todo)} to run ({total_steps} env steps) with {backend.describe()} in {log_dir}",
+        file=stream,
+        flush=True,
+    )
+    if dry_run:
+        for spec in todo:
+            print("  " + " ".join(spec.command(spec.folder(log_dir))[1:]), file=stream)
+        return result
+    if not todo:
+        return result
+
+    def say(text: str) -> None:
+        print(f"[benchmark] {text}", file=stream, flush=True)
+
+    backend.open(log_dir, extra_env or {}, say)
+    done_steps, start, last = 0, time.time(), 0.0
+    try:
+        backend.submit(todo)
+        while True:
+            for outcome in backend.poll():
+                done_steps += outcome.spec.budget.steps
+                result["finished" if outcome.ok else "failed"].append(str(outcome.spec.folder(log_dir)))
+                say(
+                    f"{outcome.spec.variant.name} {outcome.spec.env} seed {outcome.spec.seed}: {outcome.status} "
+                    f"in {_format_time(outcome.seconds)}"
+                )
+            n_done = len(result["finished"]) + len(result["failed"])
+            now = time.time()
+            if now - last >= progress_interval or n_done == len(todo):
+                last = now
+                running = backend.running()
+                current = done_steps + sum(min(steps, spec.budget.steps) for spec, steps in running.items())
+                elapsed = now - start
+                left = (total_steps - current) * elapsed / current if current > 0 else float("nan")
+                say(
+                    f"runs {n_done}/{len(todo)} done ({len(running)} running, {len(result['failed'])} failed), "
+                    f"steps {current}/{total_steps} ({100 * current / max(total_steps, 1):.0f}%), "
+                    f"elapsed {_format_time(elapsed)}, left ~{_format_time(left) if left == left else '?'}"
+                )
+            if n_done == len(todo):
+                break
+            time.sleep(backend.poll_interval)
+    except KeyboardInterrupt:
+        say(f"interrupted: {backend.stop_note} (their runs restart cleanly next time)")
+        backend.cancel()
+        raise
+    finally:
+        backend.close()
+    return result
