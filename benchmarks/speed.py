@@ -380,8 +380,9 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
         f"After the timed runs, `model.train({args.profile_steps}, batch_size)` is called on each model with its "
         "methods wrapped by wall-clock timers (ms per gradient step). `a > b` is time in `b` called from `a`; "
         "`a (self)` is `a`'s time outside the wrapped calls it makes: for `_multistep_target` that is the tensor "
-        "book-keeping around the network passes (boolean indexing, scatters into [B, K], the log-probabilities of "
-        "the stored actions, sampling a~ and its log-probability). *train (other)* is the rest of `train()` "
+        "book-keeping around the network passes (gathering flat rows, putting values back into [B, K], the "
+        "log-probabilities of the stored actions, sampling a~ and its log-probability; in 0.2.0 partly inside "
+        "`_target_policy` and `_target_values`). *train (other)* is the rest of `train()` "
         "(losses, polyak updates, `.item()`). The models are measured one after the other, so compare rows "
         "within a column more than across columns."
     )

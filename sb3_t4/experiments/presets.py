@@ -297,11 +297,7 @@ WALKER = Preset(
         "variant with torch's fused Adam."
     ),
     variants=tuple(v for v in _operators("sac") if v.name in WALKER_VARIANTS),
-    envs=(
-        EnvBudget(
-            "Walker2d-v5", steps=100_000, eval_freq=5_000, eval_episodes=10, params=_params(policy_kwargs=HOPPER_POLICY_KWARGS)
-        ),
-    ),
+    envs=(dataclasses.replace(HOPPER_BUDGET, env="Walker2d-v5", steps=100_000, eval_freq=5_000, eval_episodes=10),),
     seeds=(0, 1, 2, 3, 4),
     t4=("sac_t4", "sac_t4_coupling"),
     baselines=("sac", "sac_n5", "sac_pql"),
