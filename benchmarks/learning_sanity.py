@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
         "(`net_arch=[256, 256]`, ReLU), `buffer_size=1_000_000`, `learning_starts=100`, `batch_size=256`, "
         "`tau=0.005`, `gamma=0.99`, `train_freq=1`, `gradient_steps=1`, `ent_coef='auto'`, `target_entropy='auto'`, "
         "no action noise, no gSDE",
-        "- SACMultiStep: `operator='t4'`, `cap_length=5`, `lambda_=0.7`, T4's default proxy `disagreement='paper'` (the class defaults)",
+        "- SACMultiStep: `operator='t4'`, `cap_length=5`, `lambda_=0.7`, `disagreement='paper'` (the class defaults)",
         f"- seeds {args.seeds} (the `seed=` of the model); evaluation: deterministic policy, {args.episodes} episodes on a "
         "separate env, episode e reset with seed 10000 + 100 * seed + e (the same start states for both algorithms "
         f"and every evaluation point); evaluated after {', '.join(str(p) for p in eval_at)} env steps",
