@@ -62,17 +62,20 @@ def main(argv: list[str] | None = None) -> float:
     operator_kwargs = dict(_option(parser, text) for text in args.operator_option)
     if args.disagreement is not None:
         operator_kwargs["disagreement"] = args.disagreement
-    model = SACMultiStep(
-        "MlpPolicy",
-        args.env,
-        operator=args.operator,
-        cap_length=args.cap_length,
-        lambda_=args.lambda_,
-        operator_kwargs=operator_kwargs,
-        learning_rate=args.learning_rate,
-        seed=args.seed,
-        verbose=0,
-    )
+    try:
+        model = SACMultiStep(
+            "MlpPolicy",
+            args.env,
+            operator=args.operator,
+            cap_length=args.cap_length,
+            lambda_=args.lambda_,
+            operator_kwargs=operator_kwargs,
+            learning_rate=args.learning_rate,
+            seed=args.seed,
+            verbose=0,
+        )
+    except ValueError as error:  # a bad trace argument or operator option: one line, exit status 2
+        parser.error(str(error))
     model.learn(args.steps, progress_bar=not args.no_progress)
     if args.save:
         model.save(args.save)

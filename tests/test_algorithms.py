@@ -640,3 +640,18 @@ def test_optimize_memory_usage(algo):
     assert not hasattr(model.replay_buffer, "next_observations")
     model.learn(150)
     assert 1.0 <= model.logger.name_to_value["train/trace_length"] <= 5.0
+
+
+def test_command_line_passes_operator_options_and_refuses_bad_ones_in_one_line(capsys):
+    from sb3_t4.__main__ import main
+
+    common = ["--env", "Pendulum-v1", "--steps", "60", "--eval-episodes", "1", "--no-progress"]
+    assert math.isfinite(main([*common, "--operator-option", "disagreement=coupling"]))
+    for bad, message in (
+        (["--operator", "retrace", "--operator-option", "disagreement=paper"], "'retrace' does not take 'disagreement'"),
+        (["--operator-option", "disagreement"], "--operator-option expects NAME=VALUE"),
+        (["--operator-option", "disagreement=tv"], "Unknown disagreement 'tv'"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*common, *bad])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
