@@ -527,7 +527,17 @@ class TraceOperator(ABC):
             if last_values is None:
                 (values,) = self._require(next_values=next_values)
                 last_values = values[th.arange(rewards.shape[0], device=rewards.device), lengths - 1]
-            targets = _per_column(lambda v: self.returns_from_last(rewards, terminations, lengths, v), last_values)
+            if last_values.dim() == 1:
+                targets = self.returns_from_last(rewards, terminations, lengths, last_values)
+            else:  # [B, N]: the N columns as B * N segments, each row repeated, in one call
+                n = last_values.shape[1]
+                flat = self.returns_from_last(
+                    rewards.repeat_interleave(n, dim=0),
+                    terminations.repeat_interleave(n, dim=0),
+                    lengths.repeat_interleave(n, dim=0),
+                    last_values.reshape(-1),
+                )
+                targets = flat.reshape(-1, n)
         elif next_values is None:
             raise ValueError(f"operator {self.name!r} reads next_values, which was not given")
         elif next_values.dim() == 2:
@@ -566,13 +576,6 @@ class TraceOperator(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(gamma={self.gamma}, lambda_={self.lambda_})"
-
-
-def _per_column(returns: Callable[[th.Tensor], th.Tensor], last_values: th.Tensor) -> th.Tensor:
-    """``returns`` of ``[B]`` values applied to ``[B]``, or to each column of ``[B, N]`` (quantiles): ``[B(, N)]``."""
-    if last_values.dim() == 1:
-        return returns(last_values)
-    return th.stack([returns(last_values[:, k]) for k in range(last_values.shape[1])], dim=1)
 
 
 #: Operator name -> class (:func:`register_operator`); :meth:`~sb3_t4.registry.Registry.subscribe` is called back
