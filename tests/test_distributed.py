@@ -66,8 +66,8 @@ TINY = Preset(
     seeds=(0,),
 )
 GOOD = TINY.select(variants=["sac", "sac_t4"])
-#: The good runs, long enough (six episodes) for the progress actor to be lost and remade while they go on.
-LONG = GOOD.select(steps=1200, eval_freq=600)
+#: The good runs, long enough (fifteen episodes) for the progress actor to be lost and remade while they go on.
+LONG = GOOD.select(steps=3000, eval_freq=1500)
 #: The same sac run through the command line's quick preset (the folder differs by its preset only).
 CLI_RUN = [
     "run",
@@ -162,14 +162,27 @@ def alive(pid: int) -> bool:
         return False
 
 
-def wait_for(condition: Callable[[], object], what: str, timeout: float = 180.0) -> object:
+def wait_for(
+    condition: Callable[[], object],
+    what: str,
+    timeout: float = 180.0,
+    driver: tuple[threading.Thread, io.StringIO, dict] | None = None,
+) -> object:
+    """Poll ``condition`` until it holds. With ``driver`` (what :func:`in_thread` returns), a driver that has ended or
+    failed meanwhile stops the wait at once, and any failure says what the driver printed."""
     deadline = time.time() + timeout
     while time.time() < deadline:
         value = condition()
         if value:
             return value
+        if driver is not None and not driver[0].is_alive():
+            break
         time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+    if driver is None:
+        raise AssertionError(f"timed out waiting for {what}")
+    thread, stream, out = driver
+    state = "running" if thread.is_alive() else f"ended ({out.get('error')!r})" if "error" in out else "ended"
+    raise AssertionError(f"no {what}; the driver {state}, its output:\n{stream.getvalue()[-3000:]}")
 
 
 def started(under: Path, algo: str) -> tuple[int, int] | None:
@@ -547,16 +560,22 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
     backend = RayBackend(address=ray_address, cpus_per_run=1, retries=0, scratch_dir=str(scratch), report_interval=0.5)
     thread, stream, out = in_thread(LONG, log_dir, backend)
 
+    driver = (thread, stream, out)
+    keys = [run_key(spec) for spec in plan(LONG)]
+
     def training() -> bool:
         return bool(started(scratch, "sac") or started(scratch, "sac_t4"))
 
-    wait_for(lambda: backend.steps.get(run_key(spec_of(LONG, "sac")), 0) > 0, "a report of steps")
+    # a run's first report (0 steps, sent as its task starts) has reached the driver through the actor
+    wait_for(lambda: any(key in backend.steps for key in keys), "report through the progress actor", driver=driver)
+    wait_for(training, "run training on a Ray worker", driver=driver)
     (first,) = progress_actors()
     os.kill(first, signal.SIGKILL)
-    (second,) = wait_for(lambda: progress_actors() - {first}, "Ray to restart the progress actor")
+    (second,) = wait_for(lambda: progress_actors() - {first}, "restart of the progress actor by Ray", driver=driver)
     assert training(), "the runs ended before the progress actor was restarted"
     ray.kill(ray.get_actor(backend.progress_name), no_restart=True)
-    assert len(wait_for(lambda: progress_actors() - {first, second}, "the driver to recreate the progress actor")) == 1
+    recreated = wait_for(lambda: progress_actors() - {first, second}, "progress actor recreated by the driver", driver=driver)
+    assert len(recreated) == 1
     assert training(), "the runs ended before the progress actor was recreated"
     result = finish(thread, out, stream)
     local.join(timeout=300)
@@ -567,7 +586,7 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
         assert_same_run(spec.folder(log_dir), spec.folder(reference), spec)
         assert (spec.folder(log_dir) / "train.log").read_text().count("$ ") == 1
     assert "worker was lost" not in output and "FAILED" not in output
-    assert f"runs 2/2 done (0 running, 0 failed), steps {2 * 1200}/{2 * 1200}" in output
+    assert f"runs 2/2 done (0 running, 0 failed), steps {2 * 3000}/{2 * 3000}" in output
     wait_for(lambda: not progress_actors(), "the progress actor to end with the grid", timeout=30)
 
 
