@@ -622,6 +622,13 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
     if profile_md:
         md.append(profile_md)
         md.append("")
+    # the sequence-sampling section that chunk_speed.py writes into the same file is kept as it is
+    begin, end = "<!-- chunk_speed: begin -->", "<!-- chunk_speed: end -->"
+    if os.path.exists(args.out):
+        with open(args.out) as f:
+            previous = f.read()
+        if begin in previous and end in previous:
+            md += [previous[previous.index(begin) : previous.index(end) + len(end)], ""]
     with open(args.out, "w") as f:
         f.write("\n".join(md))
 

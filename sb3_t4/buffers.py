@@ -74,6 +74,9 @@ class SequenceSamples(NamedTuple):
     terminations: th.Tensor  # [B, K]  1 where s_{i+1} is terminal (not a time-limit truncation)
     mask: th.Tensor  # [B, K]  1 where transition i belongs to the segment (a prefix)
     log_probs: th.Tensor  # [B, K]  log beta(a_i | s_i) recorded at collection (NaN if unknown)
+    #: [B, K] int64, the storage row (``slot * n_envs + env``) of each transition, given when the segments were
+    #: sampled in chunks (``chunk_length > 1``: rows that share a stored step share its target inputs); else None
+    steps: th.Tensor | None = None
 
 
 class SequenceReplayBuffer(ReplayBuffer):
@@ -87,6 +90,10 @@ class SequenceReplayBuffer(ReplayBuffer):
     cross an episode end (termination or time-limit truncation), the write head, or
     data not yet written; segments never mix environments. Indices are built as
     ``[batch, K]`` windows, so sampling has no Python loop over the batch or the segment.
+
+    ``sample(..., chunk_length=L)`` draws the starts in chunks of ``L`` consecutive stored transitions of one env
+    (sequence sampling): each start is still uniform over the stored transitions and each segment is cut by the same
+    rules, only the rows of a batch become correlated (see :meth:`sample`).
 
     :param buffer_size: Max number of transitions (over all envs, as in SB3)
     :param observation_space: Observation space
@@ -205,8 +212,29 @@ class SequenceReplayBuffer(ReplayBuffer):
             raise ValueError("cannot sample from an empty SequenceReplayBuffer")
         return np.random.randint(0, self.pos, size=batch_size)
 
+    def _chunk_starts(self, batch_size: int, chunk_length: int) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Start positions and envs of ``batch_size`` segments drawn as ``ceil(batch_size / chunk_length)`` chunks: per
+        chunk a uniform first start and one env, then the ``chunk_length`` starts that follow it, circularly over the
+        stored transitions (from the newest, a chunk goes on at the oldest). Each start is therefore uniform over the
+        stored transitions, as in :meth:`_start_indices`; the last chunk is cut short when ``chunk_length`` does not
+        divide ``batch_size``.
+        """
+        if self.full:
+            # with optimize_memory_usage, slot ``pos`` holds the next observation of ``pos - 1``: not a start
+            first, count = (self.pos + 1, self.buffer_size - 1) if self.optimize_memory_usage else (0, self.buffer_size)
+        elif self.pos == 0:
+            raise ValueError("cannot sample from an empty SequenceReplayBuffer")
+        else:
+            first, count = 0, self.pos
+        n_chunks = -(-batch_size // chunk_length)
+        offsets = (np.random.randint(0, count, size=n_chunks)[:, None] + np.arange(chunk_length)[None, :]) % count
+        starts = ((first + offsets) % self.buffer_size).reshape(-1)[:batch_size]
+        envs = np.repeat(np.random.randint(0, self.n_envs, size=n_chunks), chunk_length)[:batch_size]
+        return starts, envs
+
     def sample(  # type: ignore[override]
-        self, batch_size: int, env: VecNormalize | None = None, length: int | None = None
+        self, batch_size: int, env: VecNormalize | None = None, length: int | None = None, chunk_length: int = 1
     ) -> SequenceSamples:
         """
         Sample ``batch_size`` segments.
@@ -215,20 +243,37 @@ class SequenceReplayBuffer(ReplayBuffer):
         :param env: VecNormalize to normalise observations and rewards at sample time
         :param length: at most this many transitions per segment (default and maximum: ``segment_length``), for a
             target that reads no further (the one-step operator reads one); the draws are the same whatever it is
+        :param chunk_length: ``L``, draw the starts as chunks of ``L`` consecutive stored transitions of one env
+            (:meth:`_chunk_starts`); the samples then carry the storage row of every transition
+            (:attr:`SequenceSamples.steps`). ``1`` (the default): independent starts, as SB3 draws them
         """
-        return self._get_samples(self._start_indices(batch_size), env=env, length=length)
+        if not isinstance(chunk_length, (int, np.integer)) or isinstance(chunk_length, bool) or chunk_length < 1:
+            raise ValueError(f"chunk_length must be an integer >= 1, got {chunk_length!r}")
+        if chunk_length == 1:
+            return self._get_samples(self._start_indices(batch_size), env=env, length=length)
+        k = self._length(length)
+        starts, env_indices = self._chunk_starts(batch_size, int(chunk_length))
+        return self._segments(starts, env_indices, k, env, with_steps=True)
+
+    def _length(self, length: int | None) -> int:
+        if length is not None and (not isinstance(length, (int, np.integer)) or length < 1):
+            raise ValueError(f"length must be an integer >= 1, got {length!r}")
+        return self.segment_length if length is None else min(int(length), self.segment_length)
 
     def _get_samples(  # type: ignore[override]
         self, batch_inds: np.ndarray, env: VecNormalize | None = None, length: int | None = None
     ) -> SequenceSamples:
-        if length is not None and (not isinstance(length, (int, np.integer)) or length < 1):
-            raise ValueError(f"length must be an integer >= 1, got {length!r}")
-        k = self.segment_length if length is None else min(int(length), self.segment_length)
+        k = self._length(length)
         env_indices = np.random.randint(0, self.n_envs, size=batch_inds.shape)  # [B]
         return self._segments(batch_inds, env_indices, k, env)
 
     def _segments(
-        self, batch_inds: np.ndarray, env_indices: np.ndarray, k: int, env: VecNormalize | None = None
+        self,
+        batch_inds: np.ndarray,
+        env_indices: np.ndarray,
+        k: int,
+        env: VecNormalize | None = None,
+        with_steps: bool = False,
     ) -> SequenceSamples:
         offsets = np.arange(k)  # [K]
         indices = (batch_inds[:, None] + offsets[None, :]) % self.buffer_size  # [B, K]
@@ -265,6 +310,7 @@ class SequenceReplayBuffer(ReplayBuffer):
             terminations=self.to_torch(terminations.astype(np.float32), copy=False),
             mask=self.to_torch(mask.astype(np.float32), copy=False),
             log_probs=self.to_torch(_take(self.log_probs, flat), copy=False),
+            steps=th.as_tensor(flat, dtype=th.long, device=self.device) if with_steps else None,
         )
 
     def _segment_observations(

@@ -67,12 +67,14 @@ __all__ = [
 ]
 
 #: The trace arguments every multi-step algorithm adds to its SB3 backbone's, ``(name, default, annotation)``: the
-#: operator, ``K``, ``lambda`` and the operator's own options (their keys in RL Zoo's YAML and Optuna too).
+#: operator, ``K``, ``lambda``, the operator's own options and ``L``, the chunk length of sequence sampling (their keys
+#: in RL Zoo's YAML and Optuna too).
 TRACE_ARGUMENTS = (
     ("operator", "t4", "str | TraceOperator"),
     ("cap_length", 5, "int"),
     ("lambda_", 0.7, "float"),
     ("operator_kwargs", None, "dict[str, Any] | None"),
+    ("chunk_length", 1, "int"),
 )
 
 #: Every input name an operator may read.

@@ -582,7 +582,7 @@ def test_vecnormalize_applied_at_sample_time() -> None:
 
 def sample_arrays(rb: SequenceReplayBuffer, seed: int, batch: int) -> list[np.ndarray]:
     np.random.seed(seed)
-    return [x.numpy() for x in rb.sample(batch)]
+    return [x.numpy() for x in rb.sample(batch) if x is not None]  # (steps: None without chunks)
 
 
 @pytest.mark.parametrize("optimize", [False, True])

@@ -52,8 +52,10 @@ class MultiStepMixin(_Host):
       (``operator_kwargs``);
     - records ``log beta(a | s)`` of every executed action beside it in the buffer;
     - computes the target of each segment by one path (:meth:`_multistep_target`), whose networks the backbone
-      evaluates (:meth:`_target_policy`, :meth:`_target_values`);
-    - logs ``train/trace_length``, ``train/trace_coef`` and, for T4, ``train/disagreement``.
+      evaluates (:meth:`_target_policy`, :meth:`_target_values`); with ``chunk_length`` L > 1 the segments are sampled
+      in chunks of L consecutive starts and those networks see each stored step of a batch once;
+    - logs ``train/trace_length``, ``train/trace_coef``, for T4 ``train/disagreement`` and, with chunks,
+      ``train/target_steps`` (stored steps evaluated per segment).
 
     A backbone implements :meth:`_sample_with_log_prob` (through the continuous or discrete mixin),
     :meth:`_target_policy` and :meth:`_target_values`.
@@ -63,6 +65,8 @@ class MultiStepMixin(_Host):
     cap_length: int
     lambda_: float
     operator_kwargs: dict[str, Any]
+    #: ``L``, the chunk length of sequence sampling (1: independent segments; models saved before it existed load with 1)
+    chunk_length: int = 1
     trace_operator: TraceOperator
     replay_buffer: SequenceReplayBuffer | None
     _last_log_prob: np.ndarray | None = None
@@ -90,6 +94,7 @@ class MultiStepMixin(_Host):
         cap_length: int = 5,
         lambda_: float = 0.7,
         operator_kwargs: dict[str, Any] | None = None,
+        chunk_length: int = 1,
         **kwargs: Any,
     ) -> None:
         """
@@ -105,6 +110,7 @@ class MultiStepMixin(_Host):
         replay_buffer_class, replay_buffer_kwargs = self._init_multistep(
             operator, cap_length, lambda_, operator_kwargs, arguments
         )
+        self.chunk_length = _check_chunk_length(chunk_length)
         super().__init__(
             **{
                 **arguments,
@@ -289,9 +295,14 @@ class MultiStepMixin(_Host):
     # ------------------------------------------------------------------ training
 
     def _sample_segments(self, batch_size: int) -> SequenceSamples:
-        """``batch_size`` segments of at most the operator's ``max_length`` transitions, normalised as SB3 samples."""
+        """
+        ``batch_size`` segments of at most the operator's ``max_length`` transitions, normalised as SB3 samples; in
+        chunks of ``chunk_length`` consecutive starts when it is above 1 (sequence sampling).
+        """
         assert isinstance(self.replay_buffer, SequenceReplayBuffer), "the multi-step algorithms sample segments"
-        return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length)
+        return self.replay_buffer.sample(
+            batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length, chunk_length=self.chunk_length
+        )
 
     @th.no_grad()
     def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
@@ -310,7 +321,8 @@ class MultiStepMixin(_Host):
         :return: the operator's result; ``targets`` is ``[B]``, or ``[B, N]`` for a critic with ``N`` quantiles
         """
         op = self.trace_operator
-        batch = TargetBatch(data, SegmentRows(data.mask > 0), ent_coef)
+        batch = TargetBatch(data, SegmentRows(data.mask > 0, data.steps), ent_coef)
+        self._target_steps += batch.rows.valid.numel()
         if op.reads_target_policy:
             batch.policy = self._target_policy(batch)
         log_pi = None if batch.policy is None else batch.rows.to_steps(batch.policy.log_pi)
@@ -344,6 +356,7 @@ class MultiStepMixin(_Host):
         # [sum of lengths, sum of traces, trace entries(, sum of p)] over the valid j >= 1, and the segment count
         self._trace_stats: th.Tensor | None = None
         self._trace_segments = 0
+        self._target_steps = 0  # the rows of SegmentRows.valid: every valid row, or one per stored step (chunks)
 
     def _accumulate_trace_stats(self, result: TraceResult, mask: th.Tensor) -> None:
         # Traces and p are zero at column 0 and past the valid length (the traces() contract), so their plain sums
@@ -364,6 +377,8 @@ class MultiStepMixin(_Host):
                 self.logger.record("train/trace_coef", coef_sum / coef_count)
                 if len(sums) > 3:
                     self.logger.record("train/disagreement", sums[3] / coef_count)
+            if self.chunk_length > 1:  # stored steps whose target inputs were evaluated, per segment
+                self.logger.record("train/target_steps", self._target_steps / self._trace_segments)
         self._reset_trace_stats()
 
     # ------------------------------------------------------------------ persistence
@@ -385,7 +400,7 @@ class MultiStepMixin(_Host):
             )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_trace_segments", "_last_log_prob"]
+        return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_trace_segments", "_target_steps", "_last_log_prob"]
 
     def save(
         self,
@@ -501,6 +516,12 @@ def _with_deprecated_disagreement(
             f"disagreement={disagreement!r} contradicts operator_kwargs['disagreement']={merged['disagreement']!r}"
         )
     return merged
+
+
+def _check_chunk_length(chunk_length: Any) -> int:
+    if not isinstance(chunk_length, (int, np.integer)) or isinstance(chunk_length, bool) or chunk_length < 1:
+        raise ValueError(f"chunk_length must be an integer >= 1, got {chunk_length!r}")
+    return int(chunk_length)
 
 
 def multistep_signature(backbone: type) -> inspect.Signature:

@@ -108,16 +108,26 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         ``min_k Qbar_k`` at ``(s_{i+1}, a~)`` on the bootstrap rows (plus the backbone's term, SAC's entropy) and at the
         stored ``(s_j, a_j)`` on the steps, in one stacked pass of the twin target critic.
         """
-        data = batch.data
-        next_actions, extra = self._bootstrap_actions(batch, plan.v_index)
-        observations, actions = take_rows(data.next_observations, plan.v_index), next_actions
+        data, rows = batch.data, batch.rows
+        # once per stored step where the segments share steps (chunks; without them, every row as it is)
+        v_rows, v_back = rows.distinct(plan.v_index)
+        next_actions, extra = self._bootstrap_actions(batch, v_rows)
+        observations, actions = take_rows(data.next_observations, v_rows), next_actions
+        q_back = None
         if plan.q_index is not None:  # (th.cat also joins DictObs, key by key)
-            observations = th.cat([cast(th.Tensor, observations), cast(th.Tensor, take_rows(data.observations, plan.q_index))])
-            actions = th.cat([actions, cast(th.Tensor, take_rows(data.actions, plan.q_index))])
+            q_rows, q_back = rows.distinct(plan.q_index)
+            observations = th.cat([cast(th.Tensor, observations), cast(th.Tensor, take_rows(data.observations, q_rows))])
+            actions = th.cat([actions, cast(th.Tensor, take_rows(data.actions, q_rows))])
         q_min = th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
         n_bootstrap = next_actions.shape[0]
         bootstrap = q_min[:n_bootstrap] if extra is None else q_min[:n_bootstrap] + extra
-        return bootstrap, None if plan.q_index is None else q_min[n_bootstrap:]
+        q_taken = None if plan.q_index is None else q_min[n_bootstrap:]
+        return _back(bootstrap, v_back), None if q_taken is None else _back(q_taken, q_back)
+
+
+def _back(values: th.Tensor, inverse: th.Tensor | None) -> th.Tensor:
+    """Values computed once per stored step, back in the order of the rows they were reduced from."""
+    return values if inverse is None else values[inverse]
 
 
 def check_behaviour_noise(operator: str | TraceOperator, action_noise: ActionNoise | None) -> None:

@@ -116,8 +116,10 @@ class DiscreteMultiStepMixin(MultiStepMixin):
         if batch.policy is None and plan.q_index is not None:
             batch.policy = self._target_policy(batch)
         if batch.policy is None:
-            values = self._target_values_at(take_rows(data.next_observations, plan.v_index))
-            return _gather_actions(values, values.mean(dim=1).argmax(dim=1)), None
+            v_rows, v_back = rows.distinct(plan.v_index)  # once per stored step where segments share steps (chunks)
+            values = self._target_values_at(take_rows(data.next_observations, v_rows))
+            bootstrap = _gather_actions(values, values.mean(dim=1).argmax(dim=1))
+            return (bootstrap if v_back is None else bootstrap[v_back]), None
         values, greedy = batch.policy.state
         keep = rows.position(plan.v_index)
         bootstrap = _gather_actions(values[keep], greedy[keep])

@@ -7,6 +7,10 @@ A target evaluates its networks on a list of such rows, never on a ``[B, K]`` gr
 the *bootstrap* rows ``i`` whose ``V(s_{i+1})`` the operator reads, and the *step* rows ``j`` whose
 ``Qbar(s_j, a_j)`` it reads (docs/operators.md, sections 2 and 5). :class:`SegmentRows` and :func:`plan_rows` make
 those lists; the backbones evaluate on them.
+
+Segments sampled in chunks (sequence sampling) share stored steps: there, :class:`SegmentRows` keeps one row per
+distinct stored step (its :attr:`~SegmentRows.valid`), and :meth:`SegmentRows.distinct` reduces any list of rows to
+one per stored step, so that every network input is evaluated once per stored step and gathered back to each row.
 """
 
 from __future__ import annotations
@@ -72,29 +76,70 @@ class SegmentRows:
     """
     The valid rows of a batch of segments and the lookups between them.
 
+    Without ``steps`` (segments drawn independently), :attr:`valid` is every valid row. With ``steps`` (segments
+    sampled in chunks, whose rows share stored transitions), :attr:`valid` holds one row per distinct stored
+    transition among the valid ones: the values a target computes there are a function of the stored transition only
+    (``s_i``, ``s_{i+1}``, ``a_i`` and, within the segment, ``a_{i+1}``), and every valid row reads them at its
+    stored transition's representative (:meth:`position`, :meth:`to_steps`).
+
     :param mask: ``[B, K]`` bool, a prefix of ``True`` per segment (as the buffer samples it)
+    :param steps: ``[B, K]`` int64, the storage row of each transition (:attr:`SequenceSamples.steps`), or ``None``
     """
 
-    def __init__(self, mask: th.Tensor) -> None:
+    def __init__(self, mask: th.Tensor, steps: th.Tensor | None = None) -> None:
         self.mask = mask
         self.shape: tuple[int, int] = (mask.shape[0], mask.shape[1])
-        #: ``[n_valid]`` the valid rows ``i < L``, flat
-        self.valid = flat_rows(mask)
+        self.steps = None if steps is None else steps.reshape(-1)
+        #: ``[n_valid]`` every valid row ``i < L``, flat
+        self.all_valid = flat_rows(mask)
+        #: ``[n]`` the rows the per-row values are computed on: every valid row, or one per distinct stored transition
+        self.valid = self.all_valid
         self._positions: th.Tensor | None = None
+        self._expand: th.Tensor | None = None  # position in valid of each all_valid row, when they differ
+        if self.steps is not None:
+            batch, k = self.shape
+            unique, inverse = th.unique(self.steps[self.all_valid], return_inverse=True)
+            # The representative of a stored transition: its row at the smallest column, so that a_{i+1} is read inside
+            # the segment wherever some row has it there (a row at column K - 1 has no a_{i+1}; an episode end or the
+            # write head after the transition is the same for every row that holds it)
+            score = (self.all_valid % k) * (batch * k) + self.all_valid
+            best = th.full(unique.shape, batch * k * k, dtype=score.dtype, device=score.device)
+            best.scatter_reduce_(0, inverse, score, reduce="amin")
+            self.valid = best % (batch * k)
+            self._expand = inverse
 
     def position(self, index: th.Tensor) -> th.Tensor:
-        """Where the valid flat rows ``index`` sit in :attr:`valid` (to read values computed on the valid rows)."""
+        """Where the valid flat rows ``index`` read their values in :attr:`valid`."""
         if self._positions is None:
-            self._positions = self.mask.reshape(-1).cumsum(0) - 1
+            if self._expand is None:
+                self._positions = self.mask.reshape(-1).cumsum(0) - 1
+            else:
+                self._positions = th.full((self.mask.numel(),), -1, dtype=th.long, device=self.mask.device)
+                self._positions.index_copy_(0, self.all_valid, self._expand)
         return self._positions[index]
 
+    def distinct(self, index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        ``index`` (valid flat rows) reduced to one row per stored transition, and where each of ``index`` finds its
+        own in that list (``values[inverse]`` puts values computed on the reduced rows back in the order of
+        ``index``). Without chunks: ``index`` itself and ``None``.
+        """
+        if self.steps is None or index.numel() == 0:
+            return index, None
+        unique, inverse = th.unique(self.steps[index], return_inverse=True)
+        first = th.full(unique.shape, index.numel(), dtype=th.long, device=index.device)
+        first.scatter_reduce_(0, inverse, th.arange(index.numel(), device=index.device), reduce="amin")
+        return index[first], inverse
+
     def successors(self, x: th.Tensor) -> th.Tensor:
-        """``x[b, i + 1]`` beside each valid row ``i`` (``a_{i+1}`` beside ``s_{i+1}``), ``[n_valid, *extra]``."""
+        """``x[b, i + 1]`` beside each row ``i`` of :attr:`valid` (``a_{i+1}`` beside ``s_{i+1}``), ``[n, *extra]``."""
         return take_rows(x, (self.valid + 1).clamp(max=self.mask.numel() - 1))  # (row K - 1: dropped by to_steps)
 
     def to_steps(self, values: th.Tensor) -> th.Tensor:
-        """Values about ``s_{i+1}`` on the valid rows, ``[n_valid, *extra]``, as a step-indexed ``[B, K, *extra]``."""
-        return put_successors(self.shape, self.valid, values)
+        """Values about ``s_{i+1}`` on :attr:`valid`, ``[n, *extra]``, as a step-indexed ``[B, K, *extra]``."""
+        if self._expand is not None:
+            values = values[self._expand]
+        return put_successors(self.shape, self.all_valid, values)
 
 
 class TargetPolicy(NamedTuple):
