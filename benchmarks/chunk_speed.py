@@ -1,6 +1,7 @@
 """
-Speed of sequence sampling: SACMultiStep / TD3MultiStep with ``chunk_length`` L against SB3's SAC / TD3 (fused Adam,
-the multi-step classes' default optimizer) on one CPU thread, by K (``cap_length``), L, operator and batch size.
+Speed of sequence sampling: SACMultiStep / TD3MultiStep with ``chunk_length`` C against SB3's SAC / TD3 (fused Adam,
+the multi-step classes' default optimizer) on one CPU thread, by K (``cap_length``), C (``chunk_length``), operator
+and batch size.
 
 The protocol is ``speed.py``'s (whose classes and timers it reuses): every model first collects ``learning_starts``
 uniformly random steps (untimed); then, per round, ``learn(steps, reset_num_timesteps=False)`` is timed (env steps:
@@ -40,10 +41,10 @@ import stable_baselines3
 import torch as th
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import speed  # noqa: E402  (benchmarks/speed.py: the same models, timers and ratios)
+import speed
 
-import sb3_t4  # noqa: E402
-from sb3_t4.reporting import cpu_model  # noqa: E402
+import sb3_t4
+from sb3_t4.reporting import cpu_model
 
 BEGIN, END = "<!-- chunk_speed: begin -->", "<!-- chunk_speed: end -->"
 OPERATORS = ("pql", "retrace", "t4", "t4_coupling")
@@ -56,7 +57,7 @@ class Row:
     algo: str
     batch_size: int
     k: int
-    key: str  # "base" or "<operator>@<L>"
+    key: str  # "base" or "<operator>@<C>"
     model: Any = None
     learn: list[float] = field(default_factory=list)
     train: list[float] = field(default_factory=list)
@@ -80,7 +81,7 @@ class Row:
         if self.key == "base":
             return f"SB3 {label} (fused Adam)"
         operator = "t4 (coupling)" if self.operator == "t4_coupling" else self.operator
-        return f"{label}MultiStep {operator}, L = {self.chunk_length}"
+        return f"{label}MultiStep {operator}, C = {self.chunk_length}"
 
 
 def make_model(row: Row, args: argparse.Namespace) -> Any:
@@ -136,11 +137,15 @@ def floors(group: list[Row]) -> dict[str, float]:
     return {key: (base_ms + value) / base_ms for key, value in extra.items()}
 
 
+def yes_no(met: bool) -> str:
+    return "yes" if met else "**no**"
+
+
 def report(groups: dict[tuple[str, int, int], list[Row]], args: argparse.Namespace, command: str, elapsed: float) -> str:
     lines = [
         BEGIN,
         "",
-        "## Sequence sampling (`chunk_length`): speed by K and L",
+        "## Sequence sampling (`chunk_length`): speed by K and C",
         "",
         f"Command: `{command}`",
         "",
@@ -152,8 +157,8 @@ def report(groups: dict[tuple[str, int, int], list[Row]], args: argparse.Namespa
         f"then `train({args.train_steps})` per row and round, rows shuffled between two SB3 runs; ratio = time per step "
         "/ the mean of the two SB3 (fused Adam) runs of the same round (median over rounds, quartiles in brackets); "
         "same optimizer in every row (fused Adam)",
-        "- L = 1 is the i.i.d. sampler (every row's target inputs evaluated per row); L > 1 samples the batch as "
-        "ceil(B / L) chunks of L consecutive starts and evaluates each stored step of the batch once",
+        "- C = 1 is the i.i.d. sampler (every row's target inputs evaluated per row); C > 1 samples the batch as "
+        "ceil(B / C) chunks of C consecutive starts and evaluates each stored step of the batch once",
         f"- rows / segment: rows through the twin target critic and the target actor inside `_multistep_target` per "
         f"sampled segment (SB3: 1 and 1), over `train({args.profile_steps})` after the rounds; floor: the gradient-step "
         "ratio left if everything but that target-network work were free (module docstring)",
@@ -175,12 +180,14 @@ def report(groups: dict[tuple[str, int, int], list[Row]], args: argparse.Namespa
             learn = speed.paired_ratio(row.learn, row.learn_ref)
             train = speed.paired_ratio(row.train, row.train_ref)
             goal = GOALS[algo].get(k) if batch_size == 256 and row.operator in ("retrace", "t4", "t4_coupling") else None
-            met = "" if goal is None else f"{'yes' if learn[0] <= goal else '**no**'} / {'yes' if train[0] <= goal else '**no**'}"
+            met = "" if goal is None else f"{yes_no(learn[0] <= goal)} / {yes_no(train[0] <= goal)}"
             f = floor.get(row.key)
             gap = "" if goal is None or f is None else f"{goal - f:+.2f}"
+            critic, actor = row.rows.get("critic", 1.0), row.rows.get("actor", 1.0)
             lines.append(
-                f"| {row.name} | {learn[0]:.2f} ({learn[1]:.2f}-{learn[2]:.2f}) | {train[0]:.2f} ({train[1]:.2f}-{train[2]:.2f}) "
-                f"| {1000 * float(np.median(row.train)):.2f} | {row.rows.get('critic', 1.0):.2f} | {row.rows.get('actor', 1.0):.2f} "
+                f"| {row.name} | {learn[0]:.2f} ({learn[1]:.2f}-{learn[2]:.2f}) "
+                f"| {train[0]:.2f} ({train[1]:.2f}-{train[2]:.2f}) "
+                f"| {1000 * float(np.median(row.train)):.2f} | {critic:.2f} | {actor:.2f} "
                 f"| {'' if f is None else f'{f:.2f}'} | {'' if goal is None else goal} | {met} | {gap} "
                 f"| {'' if row.key == 'base' else f'{row.trace_length:.2f}'} |"
             )
@@ -200,19 +207,41 @@ def write(groups: dict[tuple[str, int, int], list[Row]], args: argparse.Namespac
     out.write_text(text)
     with open(Path(args.csv), "w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["algo", "batch_size", "cap_length", "operator", "chunk_length", "env_step_ratio", "grad_step_ratio",
-                         "train_ms", "critic_rows", "actor_rows", "floor", "trace_length"])
+        writer.writerow(
+            [
+                "algo",
+                "batch_size",
+                "cap_length",
+                "operator",
+                "chunk_length",
+                "env_step_ratio",
+                "grad_step_ratio",
+                "train_ms",
+                "critic_rows",
+                "actor_rows",
+                "floor",
+                "trace_length",
+            ]
+        )
         for (algo, batch_size, k), group in groups.items():
             floor = floors(group)
             for row in group:
-                writer.writerow([
-                    algo, batch_size, k, row.operator, row.chunk_length,
-                    round(speed.paired_ratio(row.learn, row.learn_ref)[0], 4),
-                    round(speed.paired_ratio(row.train, row.train_ref)[0], 4),
-                    round(1000 * float(np.median(row.train)), 4),
-                    round(row.rows.get("critic", 1.0), 4), round(row.rows.get("actor", 1.0), 4),
-                    round(floor.get(row.key, 1.0), 4), round(row.trace_length, 4),
-                ])
+                writer.writerow(
+                    [
+                        algo,
+                        batch_size,
+                        k,
+                        row.operator,
+                        row.chunk_length,
+                        round(speed.paired_ratio(row.learn, row.learn_ref)[0], 4),
+                        round(speed.paired_ratio(row.train, row.train_ref)[0], 4),
+                        round(1000 * float(np.median(row.train)), 4),
+                        round(row.rows.get("critic", 1.0), 4),
+                        round(row.rows.get("actor", 1.0), 4),
+                        round(floor.get(row.key, 1.0), 4),
+                        round(row.trace_length, 4),
+                    ]
+                )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -246,7 +275,7 @@ def main(argv: list[str] | None = None) -> None:
         for batch_size in args.batch_sizes:
             for k in args.cap_lengths:
                 group = [Row(algo, batch_size, k, "base")]
-                group += [Row(algo, batch_size, k, f"{op}@{L}") for op in args.operators for L in args.chunk_lengths]
+                group += [Row(algo, batch_size, k, f"{op}@{c}") for op in args.operators for c in args.chunk_lengths]
                 for row in group:  # one group's models at a time: built, filled, timed, profiled, dropped
                     row.model = make_model(row, args)
                     row.model.set_logger(speed.CaptureLogger())

@@ -91,7 +91,7 @@ class SequenceReplayBuffer(ReplayBuffer):
     data not yet written; segments never mix environments. Indices are built as
     ``[batch, K]`` windows, so sampling has no Python loop over the batch or the segment.
 
-    ``sample(..., chunk_length=L)`` draws the starts in chunks of ``L`` consecutive stored transitions of one env
+    ``sample(..., chunk_length=C)`` draws the starts in chunks of ``C`` consecutive stored transitions of one env
     (sequence sampling): each start is still uniform over the stored transitions and each segment is cut by the same
     rules, only the rows of a batch become correlated (see :meth:`sample`).
 
@@ -243,7 +243,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         :param env: VecNormalize to normalise observations and rewards at sample time
         :param length: at most this many transitions per segment (default and maximum: ``segment_length``), for a
             target that reads no further (the one-step operator reads one); the draws are the same whatever it is
-        :param chunk_length: ``L``, draw the starts as chunks of ``L`` consecutive stored transitions of one env
+        :param chunk_length: ``C``, draw the starts as chunks of ``C`` consecutive stored transitions of one env
             (:meth:`_chunk_starts`); the samples then carry the storage row of every transition
             (:attr:`SequenceSamples.steps`). ``1`` (the default): independent starts, as SB3 draws them
         """

@@ -67,7 +67,7 @@ __all__ = [
 ]
 
 #: The trace arguments every multi-step algorithm adds to its SB3 backbone's, ``(name, default, annotation)``: the
-#: operator, ``K``, ``lambda``, the operator's own options and ``L``, the chunk length of sequence sampling (their keys
+#: operator, ``K``, ``lambda``, the operator's own options and ``C``, the chunk length of sequence sampling (their keys
 #: in RL Zoo's YAML and Optuna too).
 TRACE_ARGUMENTS = (
     ("operator", "t4", "str | TraceOperator"),

@@ -128,7 +128,12 @@ def test_chunks_are_consecutive_starts_of_one_env_with_the_segments_of_those_sta
 def test_each_chunked_start_is_uniform_over_the_stored_transitions(state):
     optimize = state == "full_optimize_memory"
     buffer = SequenceReplayBuffer(
-        40, spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,)), n_envs=1, segment_length=3, optimize_memory_usage=optimize,
+        40,
+        spaces.Box(-1, 1, (2,)),
+        spaces.Box(-1, 1, (1,)),
+        n_envs=1,
+        segment_length=3,
+        optimize_memory_usage=optimize,
         handle_timeout_termination=not optimize,
     )
     n_added = 25 if state == "filling" else 57
@@ -167,8 +172,9 @@ def test_segment_rows_keep_one_row_per_stored_step():
     assert th.equal(steps.reshape(-1)[reduced][back], steps.reshape(-1)[th.tensor([2, 4, 3])])
     assert reduced.numel() == 2
     values = th.tensor([10.0, 11.0, 12.0])  # about s_{i+1} of slots 3, 4, 5
-    th.testing.assert_close(rows.to_steps(values), th.tensor([[float("nan"), 10.0, 11.0], [float("nan"), 11.0, 12.0]]),
-                            equal_nan=True)
+    th.testing.assert_close(
+        rows.to_steps(values), th.tensor([[float("nan"), 10.0, 11.0], [float("nan"), 11.0, 12.0]]), equal_nan=True
+    )
     plain = SegmentRows(mask)
     assert plain.distinct(th.tensor([2, 4]))[1] is None and plain.valid.tolist() == [0, 1, 2, 3, 4]
 
@@ -215,8 +221,15 @@ def test_training_with_chunks_logs_the_steps_evaluated_and_keeps_chunk_length_on
     discrete = algo in (DQNMultiStep, QRDQNMultiStep)
     policy_kwargs = dict(net_arch=[16], n_quantiles=5) if algo is QRDQNMultiStep else dict(net_arch=[16])
     model = algo(
-        "MlpPolicy", drift_env(discrete), operator="t4", chunk_length=8, buffer_size=500, learning_starts=60,
-        batch_size=32, policy_kwargs=policy_kwargs, seed=0,
+        "MlpPolicy",
+        drift_env(discrete),
+        operator="t4",
+        chunk_length=8,
+        buffer_size=500,
+        learning_starts=60,
+        batch_size=32,
+        policy_kwargs=policy_kwargs,
+        seed=0,
     )
     model.learn(200)
     steps = model.logger.name_to_value["train/target_steps"]
@@ -227,3 +240,52 @@ def test_training_with_chunks_logs_the_steps_evaluated_and_keeps_chunk_length_on
     assert loaded.chunk_length == 8
     loaded.learn(100, reset_num_timesteps=False)
     assert "train/target_steps" in loaded.logger.name_to_value
+
+
+# ---------------------------------------------------------------------------------- RL Zoo and Optuna
+
+
+def test_optuna_adds_chunk_length_when_enabled_and_the_converter_replays_it(monkeypatch):
+    import optuna
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+    from sb3_t4.zoo import register
+    from sb3_t4.zoo.samplers import CHUNK_LENGTH_VARIABLE, chunk_length_choices
+
+    register()
+    args = (1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
+    monkeypatch.delenv(CHUNK_LENGTH_VARIABLE, raising=False)
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    assert "chunk_length" not in HYPERPARAMS_SAMPLER["sac_t4"](trial, *args)  # off unless enabled
+
+    monkeypatch.setenv(CHUNK_LENGTH_VARIABLE, "8, 1,4")
+    assert chunk_length_choices() == [1, 4, 8]
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    seen = set()
+    for _ in range(40):
+        trial = study.ask()
+        sampled = HYPERPARAMS_SAMPLER["td3_retrace"](trial, 1, 1, args[2])
+        seen.add(sampled["chunk_length"])
+        assert HYPERPARAMS_CONVERTER["td3_retrace"](trial.params)["chunk_length"] == sampled["chunk_length"]
+    assert seen == {1, 4, 8}
+    for bad in ("0,4", "four", ","):
+        monkeypatch.setenv(CHUNK_LENGTH_VARIABLE, bad)
+        with pytest.raises(ValueError, match=CHUNK_LENGTH_VARIABLE):
+            chunk_length_choices()
+
+
+def test_zoo_train_and_optimize_take_chunk_length(tmp_path):
+    from test_zoo import LEARNING_STARTS, TINY_NET, python, report, run_dir
+
+    from sb3_t4.zoo.samplers import CHUNK_LENGTH_VARIABLE
+
+    command = "-m rl_zoo3.train --algo sac_t4 --env Pendulum-v1 -n 200 --seed 0 -f logs --eval-freq -1 -params"
+    python(*command.split(), LEARNING_STARTS, TINY_NET, "chunk_length:8", cwd=tmp_path)
+    model = SACMultiStep.load(run_dir(tmp_path / "logs", "sac_t4", "Pendulum-v1") / "Pendulum-v1.zip", device="cpu")
+    assert model.chunk_length == 8
+
+    command = "-m rl_zoo3.train --algo sac_t4 --env Pendulum-v1 -optimize --n-trials 2 -n 150 -f tuned --seed 0"
+    python(*command.split(), "--eval-episodes", "1", "-params", LEARNING_STARTS, cwd=tmp_path, **{CHUNK_LENGTH_VARIABLE: "4,8"})
+    rows = report(tmp_path / "tuned", "sac_t4")
+    assert len(rows) == 2 and {row["state"] for row in rows} == {"COMPLETE"}
+    assert {int(row["params_chunk_length"]) for row in rows} <= {4, 8}

@@ -52,8 +52,8 @@ class MultiStepMixin(_Host):
       (``operator_kwargs``);
     - records ``log beta(a | s)`` of every executed action beside it in the buffer;
     - computes the target of each segment by one path (:meth:`_multistep_target`), whose networks the backbone
-      evaluates (:meth:`_target_policy`, :meth:`_target_values`); with ``chunk_length`` L > 1 the segments are sampled
-      in chunks of L consecutive starts and those networks see each stored step of a batch once;
+      evaluates (:meth:`_target_policy`, :meth:`_target_values`); with ``chunk_length`` C > 1 the segments are sampled
+      in chunks of C consecutive starts and those networks see each stored step of a batch once;
     - logs ``train/trace_length``, ``train/trace_coef``, for T4 ``train/disagreement`` and, with chunks,
       ``train/target_steps`` (stored steps evaluated per segment).
 
@@ -65,7 +65,7 @@ class MultiStepMixin(_Host):
     cap_length: int
     lambda_: float
     operator_kwargs: dict[str, Any]
-    #: ``L``, the chunk length of sequence sampling (1: independent segments; models saved before it existed load with 1)
+    #: ``C``, the chunk length of sequence sampling (1: independent segments; models saved before it existed load with 1)
     chunk_length: int = 1
     trace_operator: TraceOperator
     replay_buffer: SequenceReplayBuffer | None
@@ -400,7 +400,8 @@ class MultiStepMixin(_Host):
             )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "trace_operator", "_trace_stats", "_trace_segments", "_target_steps", "_last_log_prob"]
+        runtime = ["trace_operator", "_trace_stats", "_trace_segments", "_target_steps", "_last_log_prob"]
+        return [*super()._excluded_save_params(), *runtime]
 
     def save(
         self,
