@@ -285,7 +285,9 @@ def test_zoo_train_and_optimize_take_chunk_length(tmp_path):
     assert model.chunk_length == 8
 
     command = "-m rl_zoo3.train --algo sac_t4 --env Pendulum-v1 -optimize --n-trials 2 -n 150 -f tuned --seed 0"
-    python(*command.split(), "--eval-episodes", "1", "-params", LEARNING_STARTS, cwd=tmp_path, **{CHUNK_LENGTH_VARIABLE: "4,8"})
+    python(
+        *command.split(), "--eval-episodes", "1", "-params", LEARNING_STARTS, cwd=tmp_path, **{CHUNK_LENGTH_VARIABLE: "4,8"}
+    )
     rows = report(tmp_path / "tuned", "sac_t4")
     assert len(rows) == 2 and {row["state"] for row in rows} == {"COMPLETE"}
     assert {int(row["params_chunk_length"]) for row in rows} <= {4, 8}

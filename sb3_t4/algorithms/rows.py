@@ -126,10 +126,12 @@ class SegmentRows:
         """
         if self.steps is None or index.numel() == 0:
             return index, None
-        unique, inverse = th.unique(self.steps[index], return_inverse=True)
-        first = th.full(unique.shape, index.numel(), dtype=th.long, device=index.device)
-        first.scatter_reduce_(0, inverse, th.arange(index.numel(), device=index.device), reduce="amin")
-        return index[first], inverse
+        # the stored transitions are those of valid already: mark the ones index reaches (no sort)
+        position = self.position(index)
+        reached = th.zeros(self.valid.shape, dtype=th.bool, device=index.device)
+        reached[position] = True
+        rank = reached.cumsum(0) - 1
+        return self.valid[reached], rank[position]
 
     def successors(self, x: th.Tensor) -> th.Tensor:
         """``x[b, i + 1]`` beside each row ``i`` of :attr:`valid` (``a_{i+1}`` beside ``s_{i+1}``), ``[n, *extra]``."""

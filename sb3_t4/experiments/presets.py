@@ -284,6 +284,36 @@ SPARSE_CATCH = Preset(
 )
 
 
+#: The recommended chunk length of sequence sampling (benchmarks/speed.md, "Sequence sampling").
+CHUNK_LENGTH = 8
+
+
+def _chunk_variants(caps: Sequence[int] = (5, 20), chunk_length: int = CHUNK_LENGTH) -> tuple[Variant, ...]:
+    """SAC-T4 (paper proxy) at each cap K, with independent segments (C = 1) and with chunks of ``chunk_length``."""
+    variants = []
+    for cap in caps:
+        for chunk in (1, chunk_length):
+            params = _params(cap_length=str(cap), chunk_length=str(chunk))
+            variants.append(Variant(f"sac_t4_k{cap}_c{chunk}", "sac_t4", params, label=f"SAC-T4 K={cap} C={chunk}"))
+    return tuple(variants)
+
+
+#: Sequence sampling against independent segments, on the hopper preset's task and budget.
+HOPPER_CHUNKS = Preset(
+    name="hopper-chunks",
+    description=(
+        "Sequence sampling on Hopper-v5 (the hopper preset's hyperparameters and budget: 40k env steps, evaluation "
+        f"every 2k steps, 5 episodes), 5 seeds: SAC-T4 (paper proxy) at K=5 and K=20, each with independent segments "
+        f"(chunk_length 1) and with chunks of {CHUNK_LENGTH} consecutive starts; every variant with torch's fused Adam."
+    ),
+    variants=_chunk_variants(),
+    envs=(HOPPER_BUDGET,),
+    seeds=(0, 1, 2, 3, 4),
+    t4=tuple(f"sac_t4_k{cap}_c{CHUNK_LENGTH}" for cap in (5, 20)),
+    baselines=tuple(f"sac_t4_k{cap}_c1" for cap in (5, 20)),
+)
+
+
 #: The mission's own task, Walker2d-v5, at 100k steps (the budget at which the sample-efficiency literature reports):
 #: the sparse preset's variants (the paper's Figure 4 comparison without Retrace, which Hopper already covers).
 WALKER_VARIANTS = ("sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling")
@@ -370,6 +400,7 @@ def _build_presets() -> dict[str, Preset]:
         "sparse": SPARSE,
         "sparse-catch": SPARSE_CATCH,
         "walker": WALKER,
+        "hopper-chunks": HOPPER_CHUNKS,
         "paper": Preset(
             name="paper",
             description=(
