@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo dqn_retrace --env CartPole-v1
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8.
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are DQNMultiStep/QRDQNMultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 #
 # Every entry is the zoo's own dqn.yml entry (rl_zoo3 2.9), unchanged, plus the trace parameters, so
 # that a run differs from --algo dqn (one-step DQN) by the target only:
@@ -31,6 +32,7 @@ atari: &atari-defaults
   optimize_memory_usage: False
   operator: 'retrace'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 1.0               # the paper's Appendix D.2 (Atari: update horizon 5, lambda 1)
 
 PongNoFrameskip-v4:
@@ -57,6 +59,7 @@ CartPole-v1:
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'retrace'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
 
 LunarLander-v3:
@@ -75,6 +78,7 @@ LunarLander-v3:
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'retrace'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
 
 MountainCar-v0:
@@ -93,6 +97,7 @@ MountainCar-v0:
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'retrace'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
 
 Acrobot-v1:
@@ -111,6 +116,7 @@ Acrobot-v1:
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'retrace'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
 
 # Environments not listed above (the zoo's own "default")

@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo qrdqn_t4 --env CartPole-v1
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8 operator_kwargs:"dict(disagreement='coupling')".
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are DQNMultiStep/QRDQNMultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 #
 # Every entry is the zoo's own qrdqn.yml entry (rl_zoo3 2.9), unchanged, plus the trace parameters, so
 # that a run differs from --algo qrdqn (one-step QR-DQN) by the target only:
@@ -24,6 +25,7 @@ atari: &atari-defaults
   optimize_memory_usage: False
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 1.0               # the paper's Appendix D.2 (Atari: update horizon 5, lambda 1)
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -51,6 +53,7 @@ CartPole-v1:
   policy_kwargs: "dict(net_arch=[256, 256], n_quantiles=10)"
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -70,6 +73,7 @@ LunarLander-v3:
   policy_kwargs: "dict(net_arch=[256, 256], n_quantiles=170)"
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -89,6 +93,7 @@ MountainCar-v0:
   policy_kwargs: "dict(net_arch=[256, 256], n_quantiles=25)"
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -108,6 +113,7 @@ Acrobot-v1:
   policy_kwargs: "dict(net_arch=[256, 256], n_quantiles=25)"
   operator: 't4'
   cap_length: 5              # K, the paper's update horizon 5
+  chunk_length: 1
   lambda_: 0.7               # the package's default (the paper's MuJoCo value), not tuned here
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 

@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo sac_nstep --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params cap_length:8.
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 
@@ -21,6 +22,7 @@ Hopper-v5: &mujoco-defaults
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'nstep'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7               # not read by n-step returns
 
 HalfCheetah-v5:
@@ -51,6 +53,7 @@ Pendulum-v1:
   learning_rate: !!float 1e-3
   operator: 'nstep'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7               # not read by n-step returns
 
 LunarLanderContinuous-v3:
@@ -68,6 +71,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 'nstep'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7               # not read by n-step returns
 
 # Environments not listed above
@@ -76,6 +80,7 @@ default:
   policy: 'MlpPolicy'
   operator: 'nstep'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7               # not read by n-step returns
 
 # === DeepMind Control Suite (sb3_t4.envs registers dmc-<domain>-<task>-v0: flat state observations, 1000-step

@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo sac_retrace --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8.
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 
@@ -21,6 +22,7 @@ Hopper-v5: &mujoco-defaults
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'retrace'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 HalfCheetah-v5:
@@ -51,6 +53,7 @@ Pendulum-v1:
   learning_rate: !!float 1e-3
   operator: 'retrace'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 LunarLanderContinuous-v3:
@@ -68,6 +71,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 'retrace'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 # Environments not listed above
@@ -76,6 +80,7 @@ default:
   policy: 'MlpPolicy'
   operator: 'retrace'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 # === DeepMind Control Suite (sb3_t4.envs registers dmc-<domain>-<task>-v0: flat state observations, 1000-step

@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo sac_t4 --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8 operator_kwargs:"dict(disagreement='coupling')".
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 
@@ -21,6 +22,7 @@ Hopper-v5: &mujoco-defaults
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -52,6 +54,7 @@ Pendulum-v1:
   learning_rate: !!float 1e-3
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -70,6 +73,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -79,6 +83,7 @@ default:
   policy: 'MlpPolicy'
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 

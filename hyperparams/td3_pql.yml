@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo td3_pql --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8.
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 
@@ -25,6 +26,7 @@ Hopper-v5: &mujoco-defaults
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 HalfCheetah-v5:
@@ -63,6 +65,7 @@ Pendulum-v1:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 LunarLanderContinuous-v3:
@@ -79,6 +82,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 # Environments not listed above
@@ -91,4 +95,5 @@ default:
   noise_std: 0.1
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7

@@ -2,7 +2,8 @@
 #   python -m rl_zoo3.train --algo td3_t4 --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8 operator_kwargs:"dict(disagreement='coupling')".
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are SACMultiStep/TD3MultiStep arguments; the rest is SB3's.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are the multi-step arguments; the rest is SB3's.
 
 # === MuJoCo (-v5): the paper's Tables 2-3 in SB3's keys ===
 
@@ -25,6 +26,7 @@ Hopper-v5: &mujoco-defaults
   policy_kwargs: "dict(net_arch=[256, 256])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -64,6 +66,7 @@ Pendulum-v1:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -81,6 +84,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -94,5 +98,6 @@ default:
   noise_std: 0.1
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)

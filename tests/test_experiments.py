@@ -401,6 +401,19 @@ def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
     assert cost["runs"] == 25 and 6 < cost["core_hours"] < 11
 
 
+def test_hopper_chunks_preset_pairs_each_chunked_t4_with_its_independent_twin():
+    chunks = presets.get_preset("hopper-chunks")
+    (budget,) = chunks.envs
+    assert budget == presets.HOPPER_BUDGET and chunks.seeds == (0, 1, 2, 3, 4)
+    c = presets.CHUNK_LENGTH
+    assert chunks.t4 == (f"sac_t4_k5_c{c}", f"sac_t4_k20_c{c}") and chunks.baselines == ("sac_t4_k5_c1", "sac_t4_k20_c1")
+    commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(chunks) if spec.seed == 0}
+    assert len(commands) == 4 and all(command[command.index("--algo") + 1] == "sac_t4" for command in commands.values())
+    assert "cap_length:20" in commands[f"sac_t4_k20_c{c}"] and f"chunk_length:{c}" in commands[f"sac_t4_k20_c{c}"]
+    assert "cap_length:5" in commands["sac_t4_k5_c1"] and "chunk_length:1" in commands["sac_t4_k5_c1"]
+    assert presets.estimate_cost(chunks)["runs"] == 20
+
+
 def test_commands_and_baseline_yaml():
     quick = presets.get_preset("quick")
     specs = {(spec.variant.name, spec.env): spec for spec in plan(quick) if spec.seed == 1}

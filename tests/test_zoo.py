@@ -38,7 +38,7 @@ CONTINUOUS = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.bac
 DISCRETE = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone in ("dqn", "qrdqn"))
 ATARI = ("PongNoFrameskip-v4", "BreakoutNoFrameskip-v4")
 CLASSIC_CONTROL = ("CartPole-v1", "LunarLander-v3", "MountainCar-v0", "Acrobot-v1")
-TRACE_KEYS = ("operator", "cap_length", "lambda_", "operator_kwargs")
+TRACE_KEYS = ("operator", "cap_length", "lambda_", "operator_kwargs", "chunk_length")
 
 
 def python(*args: str, cwd: Path, check: bool = True, **extra_env: str) -> subprocess.CompletedProcess:
@@ -211,6 +211,7 @@ def test_packaged_yaml_has_the_papers_values(algo):
     for env_id in MUJOCO + OTHER_ENVS:
         assert config[env_id]["operator"] == zoo_algo.operator
         assert "operator_kwargs" not in config[env_id]  # T4 with its default proxy; another operator: -params operator
+        assert config[env_id]["chunk_length"] == 1  # independent segments unless the user asks for chunks
         assert "n_timesteps" in config[env_id] and config[env_id]["policy"] == "MlpPolicy"
     if zoo_algo.operator == "t4":  # T4's own option is shown where it would be set
         assert "# operator_kwargs: {disagreement: 'coupling'}" in text
