@@ -17,42 +17,17 @@ from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
 from sb3_t4.densities import squashed_gaussian_log_prob_np
 from sb3_t4.operators import TraceOperator, operator_class
 
-__all__ = ["SACMultiStep"]
+__all__ = ["SACMultiStep", "SoftActorMixin"]
 
 
-class SACMultiStep(ContinuousMultiStepMixin, SAC):
+class SoftActorMixin(ContinuousMultiStepMixin):
     """
-    Soft Actor-Critic whose critic target is a multi-step trace operator over
-    segments of replayed experience: T4 (Time To Truncate Trajectory, "Stochastic
-    Truncation for Multi-Step Off-Policy RL"), Retrace, Peng's Q(lambda),
-    uncorrected n-step or one-step.
-
-    Everything else is SAC (Haarnoja et al., 2018) as in Stable-Baselines3: the
-    critic is regressed at ``(s_0, a_0)`` of each segment, the actor and the entropy
-    coefficient are updated at ``s_0`` only, and the target networks by Polyak averaging.
-
-    The target policy ``pi`` of the traces is the current actor: ``log_pi`` is SB3's
-    squashed-Gaussian log-density of the stored action (inverse tanh), the same
-    formula as the behaviour log-probability recorded at collection. Warm-up
-    actions are uniform on the box (``-d log 2``). gSDE and extra action noise
-    make the behaviour density unknown; they are refused for the operators that read it.
-
-    :param operator: Name of a registered operator (``"t4"``, ``"retrace"``, ``"pql"``,
-        ``"nstep"``, ``"one_step"`` or a user-registered one) or a
-        :class:`~sb3_t4.operators.TraceOperator` instance whose ``gamma`` equals ``gamma``
-    :param cap_length: ``K``, the maximum segment length (default 5, the paper's Table 3)
-    :param lambda_: Trace decay in [0, 1] (default 0.7, the paper's Table 3; ignored by
-        ``one_step`` and ``nstep``)
-    :param disagreement: T4's disagreement proxy: ``"paper"`` (Eq. 16) or ``"coupling"``
-        (ignored by the other operators)
-
-    The remaining parameters are SAC's, unchanged (see :class:`stable_baselines3.SAC`),
-    except ``n_steps``, which must stay 1 (use ``operator="nstep"`` instead), and
-    ``replay_buffer_class``, which must be a :class:`~sb3_t4.SequenceReplayBuffer`.
+    The part of :class:`SACMultiStep` and :class:`~sb3_t4.TQCMultiStep` that comes from their shared actor, SB3's
+    squashed Gaussian with an entropy bonus: the refusals of the densities it cannot give, ``log beta`` of the executed
+    action from the acting pass, ``log pi`` of the stored actions under the current actor and the bootstrap sample
+    ``a~`` with its ``- alpha log pi(a~ | s)``. The backbone evaluates its target critic at ``a~``
+    (:meth:`_target_values`) and keeps its own ``train``.
     """
-
-    policy: SACPolicy
-    _default_tb_log_name = "SACMultiStep"
 
     def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
         if operator_class(operator).reads & {"log_mu", "log_pi"}:
@@ -63,8 +38,9 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
                 )
             if arguments["action_noise"] is not None:
                 raise ValueError(
-                    f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for SAC "
-                    "with extra action noise (a squashed Gaussian convolved with the noise); use action_noise=None"
+                    f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for "
+                    f"{self._backbone.__name__} with extra action noise (a squashed Gaussian convolved with the noise); "
+                    "use action_noise=None"
                 )
 
     # ------------------------------------------------------------------ collection
@@ -100,10 +76,10 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
 
     def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        ``a~ ~ pi(. | s_{i+1})`` of the current actor and ``- alpha log pi(a~ | s_{i+1})``: SB3's SAC target, whose
-        ``V(s) = min_k Qbar_k(s, a~) - alpha log pi(a~ | s)``. Drawn from :meth:`_target_policy`'s distribution when
-        there is one (one draw per valid row, kept at the bootstrap rows), from an actor pass at the bootstrap rows
-        otherwise (with gSDE, its latent features).
+        ``a~ ~ pi(. | s_{i+1})`` of the current actor and ``- alpha log pi(a~ | s_{i+1})``: the soft value of SB3's SAC
+        target, ``V(s) = min_k Qbar_k(s, a~) - alpha log pi(a~ | s)`` (TQC's: its truncated atoms at ``(s, a~)``, minus
+        the same term). Drawn from :meth:`_target_policy`'s distribution when there is one (one draw per valid row, kept
+        at the bootstrap rows), from an actor pass at the bootstrap rows otherwise (with gSDE, its latent features).
         """
         if batch.policy is None:
             observations = take_rows(batch.data.next_observations, v_index)
@@ -115,8 +91,43 @@ class SACMultiStep(ContinuousMultiStepMixin, SAC):
             all_actions = dist.sample()
             all_log_prob = dist.log_prob(all_actions, dist.gaussian_actions)
             next_actions, next_log_prob = all_actions[keep], all_log_prob[keep]
-        assert batch.ent_coef is not None, "SAC's target needs the entropy coefficient"
+        assert batch.ent_coef is not None, "the soft value needs the entropy coefficient"
         return next_actions, -(batch.ent_coef * next_log_prob)
+
+
+class SACMultiStep(SoftActorMixin, SAC):
+    """
+    Soft Actor-Critic whose critic target is a multi-step trace operator over
+    segments of replayed experience: T4 (Time To Truncate Trajectory, "Stochastic
+    Truncation for Multi-Step Off-Policy RL"), Retrace, Peng's Q(lambda),
+    uncorrected n-step or one-step.
+
+    Everything else is SAC (Haarnoja et al., 2018) as in Stable-Baselines3: the
+    critic is regressed at ``(s_0, a_0)`` of each segment, the actor and the entropy
+    coefficient are updated at ``s_0`` only, and the target networks by Polyak averaging.
+
+    The target policy ``pi`` of the traces is the current actor: ``log_pi`` is SB3's
+    squashed-Gaussian log-density of the stored action (inverse tanh), the same
+    formula as the behaviour log-probability recorded at collection. Warm-up
+    actions are uniform on the box (``-d log 2``). gSDE and extra action noise
+    make the behaviour density unknown; they are refused for the operators that read it.
+
+    :param operator: Name of a registered operator (``"t4"``, ``"retrace"``, ``"pql"``,
+        ``"nstep"``, ``"one_step"`` or a user-registered one) or a
+        :class:`~sb3_t4.operators.TraceOperator` instance whose ``gamma`` equals ``gamma``
+    :param cap_length: ``K``, the maximum segment length (default 5, the paper's Table 3)
+    :param lambda_: Trace decay in [0, 1] (default 0.7, the paper's Table 3; ignored by
+        ``one_step`` and ``nstep``)
+    :param disagreement: T4's disagreement proxy: ``"paper"`` (Eq. 16) or ``"coupling"``
+        (ignored by the other operators)
+
+    The remaining parameters are SAC's, unchanged (see :class:`stable_baselines3.SAC`),
+    except ``n_steps``, which must stay 1 (use ``operator="nstep"`` instead), and
+    ``replay_buffer_class``, which must be a :class:`~sb3_t4.SequenceReplayBuffer`.
+    """
+
+    policy: SACPolicy
+    _default_tb_log_name = "SACMultiStep"
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """As :meth:`stable_baselines3.SAC.train`, except the critic target comes from :meth:`_multistep_target`."""
