@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from sb3_t4.version import __version__
 
 if TYPE_CHECKING:
-    from sb3_t4.algorithms import DQNMultiStep, QRDQNMultiStep, SACMultiStep, TD3MultiStep
+    from sb3_t4.algorithms import DQNMultiStep, QRDQNMultiStep, SACMultiStep, TD3MultiStep, TQCMultiStep
     from sb3_t4.buffers import DictObs, SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
     from sb3_t4.operators import OPERATORS, TraceOperator, make_operator, register_operator
 
@@ -23,6 +23,7 @@ _HOMES = {
     "QRDQNMultiStep": "sb3_t4.algorithms",  # sb3-contrib, an optional dependency
     "SACMultiStep": "sb3_t4.algorithms",
     "TD3MultiStep": "sb3_t4.algorithms",
+    "TQCMultiStep": "sb3_t4.algorithms",  # sb3-contrib, an optional dependency
     "DictObs": "sb3_t4.buffers",
     "SequenceDictReplayBuffer": "sb3_t4.buffers",
     "SequenceReplayBuffer": "sb3_t4.buffers",
@@ -43,6 +44,7 @@ __all__ = [
     "SequenceReplayBuffer",
     "SequenceSamples",
     "TD3MultiStep",
+    "TQCMultiStep",
     "TraceOperator",
     "__version__",
     "make_operator",
