@@ -16,6 +16,7 @@ from conftest import zoo_env
 
 from sb3_t4 import DQNMultiStep, SACMultiStep, SequenceReplayBuffer
 from sb3_t4.operators import OPERATORS, TraceOperator, Traces, later_valid, register_operator
+from sb3_t4.zoo.algorithms import BACKBONES
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
@@ -79,7 +80,7 @@ def tree_backup():
     from rl_zoo3 import hyperparams_opt, utils
 
     for table in (utils.ALGOS, hyperparams_opt.HYPERPARAMS_SAMPLER, hyperparams_opt.HYPERPARAMS_CONVERTER):
-        for backbone in ("sac", "td3", "dqn", "qrdqn"):
+        for backbone in BACKBONES:
             table.pop(f"{backbone}_tree_backup", None)
 
 
@@ -91,7 +92,7 @@ def test_a_registered_operator_reaches_the_zoo_the_sampler_and_the_presets(tree_
     from sb3_t4.zoo import ZOO_ALGOS, hyperparams_path
 
     # the zoo: one algorithm per backbone, with the operator fixed
-    for backbone in ("sac", "td3", "dqn", "qrdqn"):
+    for backbone in BACKBONES:
         algo = f"{backbone}_tree_backup"
         assert ZOO_ALGOS[algo].operator == "tree_backup" and utils.ALGOS[algo] is ZOO_ALGOS[algo].cls
     cls = utils.ALGOS["sac_tree_backup"]
@@ -182,7 +183,7 @@ def scaled_trace(tmp_path, monkeypatch):
     from rl_zoo3 import hyperparams_opt, utils
 
     for table in (utils.ALGOS, hyperparams_opt.HYPERPARAMS_SAMPLER, hyperparams_opt.HYPERPARAMS_CONVERTER):
-        for backbone in ("sac", "td3", "dqn", "qrdqn"):
+        for backbone in BACKBONES:
             table.pop(f"{backbone}_scaled_trace", None)
 
 

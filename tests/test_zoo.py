@@ -4,7 +4,7 @@ RL Zoo and Optuna: the literal zoo commands in subprocesses (tiny budgets), the 
 The subprocess tests need the package installed with its hook (``pip install -e ".[tests]"``); every
 one runs in a temporary folder with ``OMP_NUM_THREADS=1`` and overrides ``learning_starts`` (the
 YAML's 10000 would mean no update at these budgets) and, where the sampler does not choose it, the
-network size. Continuous algorithms (SAC/TD3 backbones) run on Pendulum-v1, discrete ones (DQN/QR-DQN)
+network size. Continuous algorithms (SAC/TD3/TQC backbones) run on Pendulum-v1, discrete ones (DQN/QR-DQN)
 on CartPole-v1.
 """
 
@@ -36,6 +36,7 @@ MUJOCO = ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
 OTHER_ENVS = ("InvertedPendulum-v5", "Pendulum-v1", "LunarLanderContinuous-v3", "default")
 CONTINUOUS = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone in ("sac", "td3"))
 DISCRETE = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone in ("dqn", "qrdqn"))
+TQC_ALGOS = sorted(algo for algo, zoo_algo in ZOO_ALGOS.items() if zoo_algo.backbone == "tqc")
 ATARI = ("PongNoFrameskip-v4", "BreakoutNoFrameskip-v4")
 CLASSIC_CONTROL = ("CartPole-v1", "LunarLander-v3", "MountainCar-v0", "Acrobot-v1")
 TRACE_KEYS = ("operator", "cap_length", "lambda_", "operator_kwargs")
@@ -238,6 +239,26 @@ def test_discrete_yaml_is_the_zoos_plus_the_trace_parameters(algo):
         assert config[env_id]["env_wrapper"] == ["stable_baselines3.common.atari_wrappers.AtariWrapper"]
 
 
+@pytest.mark.parametrize("algo", TQC_ALGOS)
+def test_tqc_yaml_is_the_zoos_plus_the_trace_parameters(algo):
+    """Every entry of ``tqc_*.yml`` is the zoo's own ``tqc.yml`` one (its MuJoCo -v4 entries as -v5) plus K=5 and lambda."""
+    zoo_algo = ZOO_ALGOS[algo]
+    text = hyperparams_path(algo).read_text()
+    config = yaml.safe_load(text)
+    zoo_path = Path(importlib.import_module("rl_zoo3").__file__).parent / "hyperparams" / "tqc.yml"
+    zoo_config = yaml.safe_load(zoo_path.read_text())
+    mujoco = (*MUJOCO, "Swimmer-v5")
+    assert set(config) == {*mujoco, "Pendulum-v1", "LunarLanderContinuous-v3", "BipedalWalkerHardcore-v3", "default"}
+    for env_id, entry in config.items():
+        zoo_entry = zoo_config[env_id.replace("-v5", "-v4") if env_id in mujoco else env_id]
+        assert {key: value for key, value in entry.items() if key not in TRACE_KEYS} == zoo_entry, env_id
+        assert (entry["operator"], entry["cap_length"], entry["lambda_"]) == (zoo_algo.operator, 5, 0.7), env_id
+        assert "operator_kwargs" not in entry and not entry.get("use_sde", False)
+    assert config["Hopper-v5"]["top_quantiles_to_drop_per_net"] == 5 and config["Swimmer-v5"]["gamma"] == 0.999
+    if zoo_algo.operator == "t4":  # T4's own option is shown where it would be set
+        assert "# operator_kwargs: {disagreement: 'coupling'}" in text
+
+
 def test_yaml_lookup_defaults_to_the_package_and_conf_wins(tmp_path):
     from rl_zoo3.exp_manager import ExperimentManager
 
@@ -305,6 +326,9 @@ def test_sampler_extends_the_zoos_and_the_converter_replays_it(algo):
     assert model.trace_operator.name == zoo_algo.operator and model.cap_length == sampled["cap_length"]
     if zoo_algo.backbone == "qrdqn":  # the zoo's QR-DQN sampler: the DQN one plus n_quantiles
         assert model.policy.n_quantiles == trial.params["n_quantiles"]
+    if zoo_algo.backbone == "tqc":  # the zoo's TQC sampler: the SAC one plus n_quantiles and the quantiles dropped
+        assert model.critic.n_quantiles == trial.params["n_quantiles"]
+        assert model.top_quantiles_to_drop_per_net == trial.params["top_quantiles_to_drop_per_net"]
 
 
 def test_fixed_operator_baselines_refuse_another_operator():
@@ -353,6 +377,27 @@ def test_discrete_zoo_train_then_enjoy(backbone, tmp_path):
         algos, python_concurrently(*[[*command.split(), algo] for algo in algos], cwd=tmp_path), strict=True
     ):
         assert f"Loading {Path('logs') / algo / 'CartPole-v1_1' / 'CartPole-v1.zip'}" in enjoyed
+        assert "Episode Reward" in enjoyed
+
+
+def test_tqc_zoo_train_then_enjoy(tmp_path):
+    """``tqc_t4``, ``tqc_nstep``, ``tqc_pql``, ``tqc_retrace`` on Pendulum-v1, the four at once (to save time)."""
+    small = [LEARNING_STARTS, TINY_NET.replace("[32]", "[32], n_quantiles=5"), "batch_size:32"]
+    command = "-m rl_zoo3.train --env Pendulum-v1 -n 200 --seed 0 -f logs --eval-freq -1 --algo"
+    python_concurrently(
+        *[[*command.split(), algo, "-params", *small, *as_cli(trace_params(algo))] for algo in TQC_ALGOS], cwd=tmp_path
+    )
+    for algo in TQC_ALGOS:
+        run = run_dir(tmp_path / "logs", algo, "Pendulum-v1")
+        model = check_model(run / "Pendulum-v1.zip", algo, ZOO_ALGOS[algo].operator, trace_params(algo))
+        assert model._n_updates > 0 and model.critic.n_quantiles == 5
+        config = saved_config(run, "Pendulum-v1")
+        assert config["operator"] == ZOO_ALGOS[algo].operator and config["learning_rate"] == 1e-3  # the YAML's other keys
+    command = "-m rl_zoo3.enjoy --env Pendulum-v1 -f logs/ --no-render -n 200 --algo"
+    for algo, enjoyed in zip(
+        TQC_ALGOS, python_concurrently(*[[*command.split(), algo] for algo in TQC_ALGOS], cwd=tmp_path), strict=True
+    ):
+        assert f"Loading {Path('logs') / algo / 'Pendulum-v1_1' / 'Pendulum-v1.zip'}" in enjoyed
         assert "Episode Reward" in enjoyed
 
 

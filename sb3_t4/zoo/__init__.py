@@ -4,10 +4,11 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
 :func:`register` adds to RL Zoo, in place (the zoo's scripts read these objects when they run):
 
 - ``rl_zoo3.utils.ALGOS``: :data:`ZOO_ALGOS`, generated from the backbones and the registered operators
-  (:mod:`sb3_t4.zoo.algorithms`): ``sac_t4``, ``td3_t4``, ``dqn_t4``, ``qrdqn_t4`` (the backbone classes, whose
-  ``operator`` stays settable) and, per other operator, a class with the operator fixed: ``sac_nstep``,
-  ``sac_pql``, ``sac_retrace``, ``td3_pql``, ``dqn_retrace``, ... (one-step is the zoo's own algorithm);
-- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``: the zoo's SAC/TD3/DQN/QR-DQN sampler, unchanged,
+  (:mod:`sb3_t4.zoo.algorithms`): ``sac_t4``, ``td3_t4``, ``dqn_t4``, ``qrdqn_t4``, ``tqc_t4`` (the backbone
+  classes, whose ``operator`` stays settable) and, per other operator, a class with the operator fixed: ``sac_nstep``,
+  ``sac_pql``, ``sac_retrace``, ``td3_pql``, ``dqn_retrace``, ``tqc_retrace``, ... (one-step is the zoo's own
+  algorithm);
+- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``: the zoo's SAC/TD3/DQN/QR-DQN/TQC sampler, unchanged,
   plus ``cap_length``, ``lambda_`` (operators whose ``uses_lambda``) and ``disagreement`` (T4)
   (:mod:`sb3_t4.zoo.samplers`);
 - ``rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER``: the zoo's off-policy converter, so that
@@ -18,7 +19,7 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
   passed on to the constructor;
 - ``rl_zoo3.utils.get_model_path``: ``enjoy``, ``record_video`` and ``push_to_hub`` load these algorithms with
   ``buffer_size=1``, as they do the zoo's own off-policy ones (:mod:`sb3_t4.zoo.inference`);
-- ``rl_zoo3.callbacks.ParallelTrainCallback``: trains a copy of sb3_t4's own class (SAC and TD3 backbones) and
+- ``rl_zoo3.callbacks.ParallelTrainCallback``: trains a copy of sb3_t4's own class (SAC, TD3 and TQC backbones) and
   refuses DQN/QR-DQN at start (:mod:`sb3_t4.zoo.parallel`).
 
 :func:`register` is idempotent. It runs by itself when ``rl_zoo3`` is imported (the import hook

@@ -1,12 +1,12 @@
 """
 The RL Zoo algorithms of sb3_t4, generated from the backbones and the registered operators.
 
-For every backbone (``sac``, ``td3``, ``dqn``, ``qrdqn``) and every registered operator ``op``:
+For every backbone (``sac``, ``td3``, ``dqn``, ``qrdqn``, ``tqc``) and every registered operator ``op``:
 
 - ``<backbone>_t4``: the backbone's multi-step class itself (:class:`~sb3_t4.SACMultiStep`, ...), whose
   ``operator`` stays settable (default ``"t4"``);
-- ``<backbone>_<op>`` for every other operator but ``one_step`` (the zoo's own ``sac``, ``td3``, ``dqn`` and
-  ``qrdqn`` are the one-step baselines): a subclass with ``operator`` fixed to ``op`` (``SACPengQLambda``,
+- ``<backbone>_<op>`` for every other operator but ``one_step`` (the zoo's own ``sac``, ``td3``, ``dqn``,
+  ``qrdqn`` and ``tqc`` are the one-step baselines): a subclass with ``operator`` fixed to ``op`` (``SACPengQLambda``,
   ``TD3Retrace``, ...), named ``<Backbone><OperatorClass>``.
 
 An operator registered later (:func:`sb3_t4.operators.register_operator`) gets its zoo algorithms, YAML
@@ -54,12 +54,19 @@ def _qrdqn() -> type[MultiStepMixin]:
     return QRDQNMultiStep
 
 
+def _tqc() -> type[MultiStepMixin]:
+    from sb3_t4.algorithms.tqc import TQCMultiStep  # sb3-contrib: a dependency of rl-zoo3
+
+    return TQCMultiStep
+
+
 #: Backbone name -> (class name prefix, a function returning its multi-step class).
 BACKBONES: dict[str, tuple[Backbone, Any]] = {
     "sac": (Backbone("sac", "SAC"), lambda: SACMultiStep),
     "td3": (Backbone("td3", "TD3"), lambda: TD3MultiStep),
     "dqn": (Backbone("dqn", "DQN"), lambda: DQNMultiStep),
     "qrdqn": (Backbone("qrdqn", "QRDQN"), _qrdqn),
+    "tqc": (Backbone("tqc", "TQC"), _tqc),
 }
 
 #: The operator of the ``<backbone>_t4`` zoo algorithms (the backbone class itself, operator settable).

@@ -44,7 +44,8 @@ def _operator_kwargs(params: dict[str, Any], operator: str) -> dict[str, Any]:
 def sample_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict, *, algo: str) -> dict[str, Any]:
     """
     Sampler for a zoo algorithm of sb3_t4: the backbone's parameters exactly as the zoo samples them
-    (``HYPERPARAMS_SAMPLER["sac"]``, ``["td3"]``, ``["dqn"]`` or ``["qrdqn"]``), plus :func:`sample_trace_params`.
+    (``HYPERPARAMS_SAMPLER["sac"]``, ``["td3"]``, ``["dqn"]``, ``["qrdqn"]`` or ``["tqc"]``), plus
+    :func:`sample_trace_params`.
     """
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 
