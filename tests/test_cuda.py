@@ -14,7 +14,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.noise import NormalActionNoise
 
-from sb3_t4 import DictObs, DQNMultiStep, QRDQNMultiStep, SACMultiStep, TD3MultiStep
+from sb3_t4 import DictObs, DQNMultiStep, QRDQNMultiStep, SACMultiStep, TD3MultiStep, TQCMultiStep
 from sb3_t4.algorithms.base import random_state
 
 pytestmark = pytest.mark.skipif(not th.cuda.is_available(), reason="needs a CUDA device")
@@ -25,12 +25,14 @@ BACKBONES = [
     (TD3MultiStep, "Pendulum-v1"),
     (DQNMultiStep, "CartPole-v1"),
     (QRDQNMultiStep, "CartPole-v1"),
+    (TQCMultiStep, "Pendulum-v1"),
 ]
 
 
 def cuda_model(algo, env: Any, operator: str, policy: str = "MlpPolicy", **kwargs: Any):
     defaults: dict[str, Any] = dict(learning_starts=30, buffer_size=500, batch_size=16, seed=0, device="cuda")
-    defaults["policy_kwargs"] = dict(net_arch=[16], n_quantiles=5) if algo is QRDQNMultiStep else dict(net_arch=[16])
+    quantiles = algo in (QRDQNMultiStep, TQCMultiStep)
+    defaults["policy_kwargs"] = dict(net_arch=[16], n_quantiles=5) if quantiles else dict(net_arch=[16])
     if algo is TD3MultiStep:
         defaults["action_noise"] = NormalActionNoise(np.zeros(1), 0.3 * np.ones(1))
     if algo in (DQNMultiStep, QRDQNMultiStep):
@@ -51,7 +53,7 @@ def test_updates_on_cuda(algo, env_id, operator, tmp_path):
         assert np.isfinite(model.replay_buffer.log_probs[:90]).all()  # collected on the GPU, stored on the host
     data = model.replay_buffer.sample(8)
     assert all(tensor.is_cuda for tensor in data)
-    result = model._multistep_target(data, th.ones(1, device="cuda") if algo is SACMultiStep else None)
+    result = model._multistep_target(data, th.ones(1, device="cuda") if algo in (SACMultiStep, TQCMultiStep) else None)
     assert result.targets.is_cuda and th.isfinite(result.targets).all()
 
     state = random_state(model)
@@ -82,7 +84,7 @@ class CudaDictEnv(gym.Env):
         return self._obs(), float(-np.sum(self.x**2)), False, self.t >= 20, {}
 
 
-@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep])
+@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep, TQCMultiStep])
 def test_dict_observations_on_cuda(algo):
     model = cuda_model(algo, CudaDictEnv(), "t4", policy="MultiInputPolicy")
     model.learn(80)

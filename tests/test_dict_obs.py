@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from sb3_contrib import QRDQN
+from sb3_contrib import QRDQN, TQC
 from stable_baselines3 import DQN, SAC, TD3
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.logger import Logger
@@ -30,6 +30,7 @@ from sb3_t4 import (
     SequenceReplayBuffer,
     SequenceSamples,
     TD3MultiStep,
+    TQCMultiStep,
 )
 
 OPERATORS = ["one_step", "nstep", "pql", "retrace", "t4"]
@@ -270,7 +271,8 @@ class DictEnv(gym.Env):
 def dict_model(algo, operator="t4", **kwargs):
     discrete = algo in (DQNMultiStep, QRDQNMultiStep)
     defaults: dict[str, Any] = dict(learning_starts=40, buffer_size=1_000, batch_size=16, seed=0)
-    defaults["policy_kwargs"] = dict(net_arch=[16], n_quantiles=5) if algo is QRDQNMultiStep else dict(net_arch=[16])
+    quantiles = algo in (QRDQNMultiStep, TQCMultiStep)
+    defaults["policy_kwargs"] = dict(net_arch=[16], n_quantiles=5) if quantiles else dict(net_arch=[16])
     if algo is TD3MultiStep:
         defaults["action_noise"] = NormalActionNoise(np.zeros(2), 0.3 * np.ones(2))
     if discrete:
@@ -279,7 +281,7 @@ def dict_model(algo, operator="t4", **kwargs):
     return algo("MultiInputPolicy", DictEnv(discrete=discrete), operator=operator, **defaults)
 
 
-@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep])
+@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep, TQCMultiStep])
 @pytest.mark.parametrize("operator", OPERATORS)
 def test_continuous_backbones_train_save_and_load(algo, operator, tmp_path):
     model = dict_model(algo, operator)
@@ -323,7 +325,7 @@ def test_the_buffer_follows_the_observation_space():
     assert type(SACMultiStep("MlpPolicy", "Pendulum-v1", buffer_size=100).replay_buffer) is SequenceReplayBuffer
     with pytest.raises(ValueError, match="use SequenceReplayBuffer"):
         SACMultiStep("MlpPolicy", "Pendulum-v1", buffer_size=100, replay_buffer_class=SequenceDictReplayBuffer)
-    for algo in (SACMultiStep, TD3MultiStep, DQNMultiStep, QRDQNMultiStep):
+    for algo in (SACMultiStep, TD3MultiStep, DQNMultiStep, QRDQNMultiStep, TQCMultiStep):
         with pytest.raises(ValueError, match="HerReplayBuffer is not supported: its goal relabelling"):
             dict_model(algo, replay_buffer_class=HerReplayBuffer)
 
@@ -354,12 +356,14 @@ def same_start_dict(ours, theirs) -> None:
 
 
 @pytest.mark.parametrize(
-    ("ours_algo", "theirs_algo"), [(SACMultiStep, SAC), (TD3MultiStep, TD3), (DQNMultiStep, DQN), (QRDQNMultiStep, QRDQN)]
+    ("ours_algo", "theirs_algo"),
+    [(SACMultiStep, SAC), (TD3MultiStep, TD3), (DQNMultiStep, DQN), (QRDQNMultiStep, QRDQN), (TQCMultiStep, TQC)],
 )
 def test_one_step_training_equals_sb3_with_dict_observations(ours_algo, theirs_algo):
     """``one_step`` (segments of K = 5, only their first transition read) gives SB3's networks after 3 updates."""
     discrete = ours_algo in (DQNMultiStep, QRDQNMultiStep)
-    policy_kwargs: dict[str, Any] = dict(net_arch=[16], n_quantiles=5) if ours_algo is QRDQNMultiStep else dict(net_arch=[16])
+    quantiles = ours_algo in (QRDQNMultiStep, TQCMultiStep)
+    policy_kwargs: dict[str, Any] = dict(net_arch=[16], n_quantiles=5) if quantiles else dict(net_arch=[16])
     extra: dict[str, Any] = {"policy_delay": 1} if ours_algo is TD3MultiStep else {}
     # SB3's default Adam on our side too (not torch's fused one: the same update, other rounding)
     ours = dict_model(

@@ -24,7 +24,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.save_util import load_from_zip_file
 
-from sb3_t4 import DQNMultiStep, QRDQNMultiStep, SACMultiStep, TD3MultiStep
+from sb3_t4 import DQNMultiStep, QRDQNMultiStep, SACMultiStep, TD3MultiStep, TQCMultiStep
 
 ZOO_TIMEOUT = 300
 
@@ -112,7 +112,8 @@ def drift(tmp_path_factory) -> Path:
 def build(algo, env, **kwargs):
     """A tiny seeded model: constant learning rate and epsilon (SB3's schedules depend on the total budget)."""
     defaults: dict[str, Any] = dict(learning_starts=50, buffer_size=1_000, batch_size=32, seed=0, operator="t4")
-    defaults["policy_kwargs"] = dict(net_arch=[16], n_quantiles=5) if algo is QRDQNMultiStep else dict(net_arch=[16])
+    quantiles = algo in (QRDQNMultiStep, TQCMultiStep)
+    defaults["policy_kwargs"] = dict(net_arch=[16], n_quantiles=5) if quantiles else dict(net_arch=[16])
     if algo is TD3MultiStep:
         n_actions = env.action_space.shape[0]
         defaults["action_noise"] = OrnsteinUhlenbeckActionNoise(np.zeros(n_actions), 0.3 * np.ones(n_actions))
@@ -154,6 +155,7 @@ CASES = [
     (TD3MultiStep, "Pendulum-v1"),
     (DQNMultiStep, "CartPole-v1"),
     (QRDQNMultiStep, "CartPole-v1"),
+    (TQCMultiStep, "Pendulum-v1"),
 ]
 
 
