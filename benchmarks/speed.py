@@ -1,5 +1,6 @@
 """
-Speed benchmark: SACMultiStep / TD3MultiStep against SB3's SAC / TD3 on one CPU thread.
+Speed benchmark: SACMultiStep / TD3MultiStep / TQCMultiStep against SB3's SAC / TD3 and sb3-contrib's TQC on one CPU
+thread.
 
 What is measured, for every configuration (backbone x operator x batch size):
 
@@ -22,6 +23,8 @@ Usage (the command that produced ``speed.md``)::
 
     python benchmarks/speed.py --env Hopper-v5 --steps 60 --train-steps 30 --repeats 20 \
         --batch-sizes 100 256 --algos sac td3 --profile --out benchmarks/speed.md
+
+``--algos tqc`` (sb3-contrib installed) measures TQCMultiStep against sb3-contrib's TQC the same way.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import io
 import os
 import platform
 import random
+import shlex
 import sys
 import time
 import warnings
@@ -64,6 +68,9 @@ GOALS: dict[str, dict[str, dict[int, float]]] = {
 GOALS["sac"]["pql"] = {100: 1.3, 256: 1.7}
 #: Goals for the default against default ratio (our class with its defaults / SB3's class with its defaults), batch 100.
 DEFAULT_GOALS = {"sac": {"t4": 1.15}, "td3": {"t4": 1.35}}
+#: Row labels: the reference class of each backbone and the multi-step class's name.
+REFERENCE = {"sac": "SB3 SAC", "td3": "SB3 TD3", "tqc": "sb3-contrib TQC"}
+MULTISTEP = {"sac": "SACMultiStep", "td3": "TD3MultiStep", "tqc": "TQCMultiStep"}
 #: Goal for the non-train time per env step (acting, log beta, storing): at most this many ms above SB3's.
 NON_TRAIN_GOAL_MS = 0.1
 FUSED = dict(optimizer_kwargs=dict(fused=True))
@@ -119,7 +126,7 @@ def make_model(algo: str, key: str, env_id: str, batch_size: int, args: argparse
     if algo == "td3":
         n_actions = int(np.prod(env.action_space.shape))  # type: ignore[arg-type]
         common["action_noise"] = NormalActionNoise(np.zeros(n_actions), args.td3_noise * np.ones(n_actions))
-    backbone, multistep = (SAC, SACMultiStep) if algo == "sac" else (TD3, TD3MultiStep)
+    backbone, multistep = backbone_classes(algo)
     if key == "base_default":
         return backbone("MlpPolicy", env, **common)
     fused = dict(common, policy_kwargs=dict(common["policy_kwargs"], **FUSED))
@@ -139,16 +146,27 @@ def make_model(algo: str, key: str, env_id: str, batch_size: int, args: argparse
     )
 
 
+def backbone_classes(algo: str) -> tuple[type[BaseAlgorithm], type[BaseAlgorithm]]:
+    """The reference class of a backbone and its multi-step class."""
+    if algo == "tqc":
+        from sb3_contrib import TQC
+
+        from sb3_t4 import TQCMultiStep
+
+        return TQC, TQCMultiStep
+    return (SAC, SACMultiStep) if algo == "sac" else (TD3, TD3MultiStep)
+
+
 def build_configs(args: argparse.Namespace) -> list[Config]:
     configs = []
     for algo in args.algos:
-        label = "SAC" if algo == "sac" else "TD3"
+        reference, multistep = REFERENCE[algo], MULTISTEP[algo]
         keys = [
-            ("base", f"SB3 {label} (fused Adam)"),
-            ("base_default", f"SB3 {label} (default Adam)"),
-            ("sb3_nstep5", f"SB3 {label} n_steps={args.cap_length} (fused Adam)"),
-            *[(op, f"{label}MultiStep {op}") for op in OPERATOR_NAMES],
-            ("t4_coupling", f"{label}MultiStep t4 (coupling)"),
+            ("base", f"{reference} (fused Adam)"),
+            ("base_default", f"{reference} (default Adam)"),
+            ("sb3_nstep5", f"{reference} n_steps={args.cap_length} (fused Adam)"),
+            *[(op, f"{multistep} {op}") for op in OPERATOR_NAMES],
+            ("t4_coupling", f"{multistep} t4 (coupling)"),
         ]
         for batch_size in args.batch_sizes:
             for key, name in keys:
@@ -324,6 +342,7 @@ TARGET_PASSES = {
     },
     "td3": {"critic": "_multistep_target > critic_target.forward", "actor": "_multistep_target > actor_target.forward"},
 }
+TARGET_PASSES["tqc"] = TARGET_PASSES["sac"]  # the same actor; the critic pass is that of the quantile critics
 
 
 def network_floor(
@@ -341,8 +360,8 @@ def network_floor(
     """
     times = dict(results)
     rows = dict(rows_per_segment)
-    base_name = next(name for name, _ in results if name.startswith("SB3"))
-    multistep = [name for name, _ in results if not name.startswith("SB3")]
+    base_name = next(name for name, _ in results if keys[name] == "base")
+    multistep = [name for name, _ in results if not keys[name].startswith("base")]
     slopes = {}
     for network, path in TARGET_PASSES[algo].items():
         points = [(rows[n][path] * batch_size, times[n][path]) for n in multistep if path in rows[n] and path in times[n]]
@@ -364,7 +383,7 @@ def network_floor(
         critic = rows[name].get(TARGET_PASSES[algo]["critic"], 0.0)
         actor = rows[name].get(TARGET_PASSES[algo]["actor"], 0.0)
         extra = slopes["critic"] * max(critic - 1.0, 0.0) * batch_size + slopes["actor"] * max(actor - 1.0, 0.0) * batch_size
-        goal = GOALS[algo].get(keys[name], {}).get(batch_size)
+        goal = GOALS.get(algo, {}).get(keys[name], {}).get(batch_size)
         lines.append(
             f"| {name} | {critic:.2f} | {actor:.2f} | {(base + extra) / base:.2f} | "
             f"{times[name]['train (wall)'] / base:.2f} | {'' if goal is None else goal} |"
@@ -485,13 +504,19 @@ def profile_models(configs: list[Config], args: argparse.Namespace) -> str:
 
 def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list[str]:
     """The report's title, command, versions, hardware and the protocol of the measurement."""
+    references = " / ".join(f"{'sb3-contrib' if algo == 'tqc' else 'SB3'}'s {algo.upper()}" for algo in args.algos)
+    contrib = ""
+    if "tqc" in args.algos:
+        import sb3_contrib
+
+        contrib = f", sb3-contrib {sb3_contrib.__version__}"
     return [
-        "# Speed: multi-step SAC / TD3 against SB3's SAC / TD3",
+        f"# Speed: multi-step {' / '.join(algo.upper() for algo in args.algos)} against {references}",
         "",
         f"Command: `{command}`",
         "",
         f"- versions: python {platform.python_version()}, torch {th.__version__}, stable-baselines3 "
-        f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
+        f"{stable_baselines3.__version__}{contrib}, gymnasium {gym.__version__}, sb3_t4 {sb3_t4.__version__}",
         f"- CPU: {cpu_model()}, {os.cpu_count()} CPU(s); "
         f"`torch.set_num_threads({args.threads})` (torch reports {th.get_num_threads()} thread(s)); "
         "device cpu; a virtual machine on a shared host, whose speed drifts within a run (the quartiles below show "
@@ -500,8 +525,9 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         "`net_arch=[256, 256]` for actor and critics of every row (SB3's default MLP for SAC; SB3's TD3 default is "
         "[400, 300], replaced by [256, 256] so that both backbones match the paper's networks); "
         f"K = `cap_length` = {args.cap_length}, `lambda_` = {args.lambda_}; TD3 (all TD3 rows) with "
-        f"`NormalActionNoise(0, {args.td3_noise})`; SB3 defaults otherwise (SAC lr 3e-4, automatic entropy; TD3 lr 1e-3, "
-        f"policy_delay 2; gamma 0.99, tau 0.005), `buffer_size={args.buffer_size}`, seed {args.seed}",
+        f"`NormalActionNoise(0, {args.td3_noise})`; SB3's (sb3-contrib's for TQC) defaults otherwise (SAC lr 3e-4, "
+        "automatic entropy; TD3 lr 1e-3, policy_delay 2; TQC lr 3e-4, automatic entropy, 2 critics of 25 quantiles, "
+        f"2 dropped per critic; gamma 0.99, tau 0.005), `buffer_size={args.buffer_size}`, seed {args.seed}",
         f"- protocol: each model first collects `learning_starts={args.learning_starts}` uniformly random steps "
         f"(untimed), then per repeat `learn({args.steps}, reset_num_timesteps=False)` is timed (env steps/s, includes "
         f"acting, env stepping, storing, and for the multi-step classes computing log beta of every action) and then "
@@ -516,13 +542,14 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         "- optimizers: every SB3 row named *fused Adam* gets `optimizer_kwargs=dict(fused=True)` through "
         "`policy_kwargs`; the multi-step rows use their default, which is the same fused Adam (torch's fused "
         "implementation of the same update); *SB3 (default Adam)* is SB3 as a user gets it (torch's default Adam)",
-        "- ratio (same optimizer) = time per step of the row / time per step of SB3 SAC (or TD3) with the fused Adam at "
+        "- ratio (same optimizer) = time per step of the row / time per step of the reference (SB3's SAC or TD3, "
+        "sb3-contrib's TQC) with the fused Adam at "
         "the same batch size (a slowdown: 1.5 means 1.5x the time, i.e. 1/1.5 of the steps/s); ratio (default vs "
         "default) = time per env step of the row / that of SB3's class with its own defaults (the mean of its two "
         "bracketing runs) in the same round",
         "- goals: one_step <= 1.03 and nstep <= 1.05 (SAC and TD3, both sizes); SAC pql <= 1.3, retrace and t4 <= 1.45 "
         "at batch 100 and <= 1.7 at 256; TD3 retrace and t4 <= 1.6 at batch 100 and <= 1.9 at 256 (t4 coupling held "
-        "to t4's goal; no goal for TD3 pql); default against default at batch 100: SACMultiStep t4 <= 1.15, "
+        "to t4's goal; no goal for TD3 pql, nor for TQC); default against default at batch 100: SACMultiStep t4 <= 1.15, "
         'TD3MultiStep t4 <= 1.35; non-train time per env step at most 0.1 ms above SB3\'s (fused) row. "goal met" is '
         "given for the env-steps ratio and for the gradient-step ratio",
         "- non-train ms/env step: median time per env step of the collection-only chunks (acting, log beta, env "
@@ -531,6 +558,7 @@ def header_lines(args: argparse.Namespace, command: str, elapsed: float) -> list
         "- trace length: mean of `train/trace_length` logged by the algorithm over every update of the timed runs "
         "(coef: `train/trace_coef`, p: `train/disagreement`, T4 only)",
         f"- total wall time of the run: {elapsed / 60:.1f} min",
+        *([f"- {args.note}"] if args.note else []),
         "",
     ]
 
@@ -543,9 +571,9 @@ def write_report(configs: list[Config], args: argparse.Namespace, command: str, 
         trace = {k: (float(np.mean(v)) if v else None) for k, v in logger.captured.items()}
         learn_ratio, learn_q25, learn_q75 = paired_ratio(config.learn_s_per_step, config.learn_ref)
         train_ratio, train_q25, train_q75 = paired_ratio(config.train_s_per_step, config.train_ref)
-        goal = GOALS[config.algo].get(config.key, {}).get(config.batch_size)
+        goal = GOALS.get(config.algo, {}).get(config.key, {}).get(config.batch_size)
         default_ratio, default_q25, default_q75 = paired_ratio(config.learn_s_per_step, config.default_ref)
-        default_goal = DEFAULT_GOALS[config.algo].get(config.key) if config.batch_size == 100 else None
+        default_goal = DEFAULT_GOALS.get(config.algo, {}).get(config.key) if config.batch_size == 100 else None
         non_train = float(np.median(config.collect_s_per_step))
         over_sb3 = paired_difference(config.collect_s_per_step, config.collect_ref)
         rows.append(
@@ -633,7 +661,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train-steps", type=int, default=30, help="gradient steps per timed direct train() call")
     parser.add_argument("--repeats", type=int, default=20, help="rounds per backbone and batch size")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[100, 256])
-    parser.add_argument("--algos", nargs="+", choices=["sac", "td3"], default=["sac", "td3"])
+    parser.add_argument("--algos", nargs="+", choices=["sac", "td3", "tqc"], default=["sac", "td3"])
     parser.add_argument("--learning-starts", type=int, default=2000)
     parser.add_argument("--buffer-size", type=int, default=100_000)
     parser.add_argument("--cap-length", type=int, default=5)
@@ -644,8 +672,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile", action="store_true", help="append a profile of one gradient step")
     parser.add_argument("--profile-steps", type=int, default=100)
     parser.add_argument("--out", default="benchmarks/speed.md")
+    parser.add_argument("--note", default="", help="a line on the conditions of the run, added to the report's header")
     args = parser.parse_args(argv)
-    command = "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
+    command = "python " + shlex.join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
     th.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
