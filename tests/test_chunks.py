@@ -13,7 +13,7 @@ from gymnasium import spaces
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_t4 import DQNMultiStep, QRDQNMultiStep, SACMultiStep, SequenceReplayBuffer, TD3MultiStep
+from sb3_t4 import DQNMultiStep, QRDQNMultiStep, SACMultiStep, SequenceReplayBuffer, TD3MultiStep, TQCMultiStep
 from sb3_t4.algorithms.rows import SegmentRows
 
 OPERATORS = ("one_step", "nstep", "pql", "retrace", "t4")
@@ -48,6 +48,8 @@ def filled(algo, operator: str, chunk_length: int = 8, **kwargs):
     """A model whose buffer (100 slots per env, two envs) has wrapped, filled by its own warm-up; no training."""
     discrete = algo in (DQNMultiStep, QRDQNMultiStep)
     policy_kwargs = dict(net_arch=[16], n_quantiles=5) if algo is QRDQNMultiStep else dict(net_arch=[16])
+    if algo is TQCMultiStep:
+        policy_kwargs = dict(net_arch=[16], n_quantiles=5, n_critics=2)
     if algo is TD3MultiStep:
         kwargs.setdefault("target_noise_clip", 0.0)  # deterministic bootstrap actions; log pi keeps its width
     model = algo(
@@ -85,7 +87,7 @@ class RowCounter:
 
 
 def target_network(model) -> th.nn.Module:
-    if isinstance(model, (SACMultiStep, TD3MultiStep)):
+    if isinstance(model, (SACMultiStep, TD3MultiStep, TQCMultiStep)):
         return model.critic_target
     return model.quantile_net_target if isinstance(model, QRDQNMultiStep) else model.q_net_target
 
@@ -182,7 +184,7 @@ def test_segment_rows_keep_one_row_per_stored_step():
 # ---------------------------------------------------------------------------------- the targets
 
 
-@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep, DQNMultiStep, QRDQNMultiStep])
+@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep, TQCMultiStep, DQNMultiStep, QRDQNMultiStep])
 @pytest.mark.parametrize("operator", OPERATORS)
 def test_chunked_targets_equal_the_per_row_targets_with_fewer_network_rows(algo, operator, monkeypatch):
     """
@@ -191,14 +193,15 @@ def test_chunked_targets_equal_the_per_row_targets_with_fewer_network_rows(algo,
     and the target networks see fewer rows. The buffer has wrapped and holds two envs, terminations and truncations.
     """
     monkeypatch.setattr(SquashedDiagGaussianDistribution, "sample", SquashedDiagGaussianDistribution.mode)
-    kwargs = {"operator_kwargs": {"disagreement": "coupling"}} if operator == "t4" and algo is SACMultiStep else {}
+    coupling = operator == "t4" and algo in (SACMultiStep, TQCMultiStep)
+    kwargs = {"operator_kwargs": {"disagreement": "coupling"}} if coupling else {}
     model = filled(algo, operator, **kwargs)
     model.policy.set_training_mode(False)
     np.random.seed(1)
     data = model._sample_segments(64)
     assert data.steps is not None and data.terminations.sum() > 0
     assert operator == "one_step" or (data.mask.sum(1) < data.mask.shape[1]).any()  # segments cut by episode ends
-    ent_coef = th.tensor(0.3) if algo is SACMultiStep else None
+    ent_coef = th.tensor(0.3) if algo in (SACMultiStep, TQCMultiStep) else None
     counter = RowCounter(target_network(model))
     th.manual_seed(7)
     chunked = model._multistep_target(data, ent_coef)
@@ -216,7 +219,7 @@ def test_chunked_targets_equal_the_per_row_targets_with_fewer_network_rows(algo,
         assert (per_row.lengths < data.mask.sum(dim=1)).any(), "no truncation happened: the test would be vacuous"
 
 
-@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep, DQNMultiStep, QRDQNMultiStep])
+@pytest.mark.parametrize("algo", [SACMultiStep, TD3MultiStep, TQCMultiStep, DQNMultiStep, QRDQNMultiStep])
 def test_training_with_chunks_logs_the_steps_evaluated_and_keeps_chunk_length_on_load(algo, tmp_path):
     discrete = algo in (DQNMultiStep, QRDQNMultiStep)
     policy_kwargs = dict(net_arch=[16], n_quantiles=5) if algo is QRDQNMultiStep else dict(net_arch=[16])

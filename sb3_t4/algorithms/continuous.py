@@ -105,8 +105,9 @@ class ContinuousMultiStepMixin(MultiStepMixin):
 
     def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        ``min_k Qbar_k`` at ``(s_{i+1}, a~)`` on the bootstrap rows (plus the backbone's term, SAC's entropy) and at the
-        stored ``(s_j, a_j)`` on the steps, in one stacked pass of the twin target critic.
+        :meth:`_target_critic` (``min_k Qbar_k``, or TQC's atoms) at ``(s_{i+1}, a~)`` on the bootstrap rows (plus the
+        backbone's term, SAC's entropy) and at the stored ``(s_j, a_j)`` on the steps, in one stacked pass of the target
+        critic.
         """
         data, rows = batch.data, batch.rows
         # once per stored step where the segments share steps (chunks; without them, every row as it is)
@@ -118,11 +119,17 @@ class ContinuousMultiStepMixin(MultiStepMixin):
             q_rows, q_back = rows.distinct(plan.q_index)
             observations = th.cat([cast(th.Tensor, observations), cast(th.Tensor, take_rows(data.observations, q_rows))])
             actions = th.cat([actions, cast(th.Tensor, take_rows(data.actions, q_rows))])
-        q_min = th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
+        values = self._target_critic(cast(th.Tensor, observations), actions)
         n_bootstrap = next_actions.shape[0]
-        bootstrap = q_min[:n_bootstrap] if extra is None else q_min[:n_bootstrap] + extra
-        q_taken = None if plan.q_index is None else q_min[n_bootstrap:]
+        bootstrap = values[:n_bootstrap]
+        if extra is not None:  # (on every atom of a distributional critic)
+            bootstrap = bootstrap + extra.reshape(-1, *([1] * (bootstrap.dim() - 1)))
+        q_taken = None if plan.q_index is None else values[n_bootstrap:]
         return _back(bootstrap, v_back), None if q_taken is None else _back(q_taken, q_back)
+
+    def _target_critic(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The target critic's value at ``(s, a)``: ``min_k Qbar_k`` of the twin target critic ``[n]`` (SAC, TD3)."""
+        return th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
 
 
 def _back(values: th.Tensor, inverse: th.Tensor | None) -> th.Tensor:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import cast
-
 import numpy as np
 import torch as th
 from sb3_contrib import TQC
@@ -11,7 +9,6 @@ from sb3_contrib.common.utils import quantile_huber_loss
 from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_t4.algorithms.rows import TargetBatch, TargetPlan, take_rows
 from sb3_t4.algorithms.sac import SoftActorMixin
 
 __all__ = ["TQCMultiStep"]
@@ -62,28 +59,14 @@ class TQCMultiStep(SoftActorMixin, TQC):
         """``N``, the atoms of a target: every critic's quantiles less the ``top_quantiles_to_drop_per_net`` of each."""
         return self.critic.quantiles_total - self.top_quantiles_to_drop_per_net * self.critic.n_critics
 
-    def _target_atoms(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """TQC's target atoms at ``(s, a)``: the target critics' quantiles pooled, sorted, the top dropped ``[n, N]``."""
+    def _target_critic(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        TQC's target atoms at ``(s, a)``: the target critics' quantiles pooled, sorted, the top dropped ``[n, N]``
+        (the continuous mixin's ``_target_values`` adds ``- alpha log pi`` to every atom of ``V``).
+        """
         quantiles = self.critic_target(observations, actions)  # [n, n_critics, n_quantiles]
         atoms, _ = th.sort(quantiles.reshape(quantiles.shape[0], -1))
         return atoms[:, : self.n_target_atoms]
-
-    def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
-        """
-        ``V(s_{i+1})``, the atoms at ``(s_{i+1}, a~)`` minus ``alpha log pi(a~ | s_{i+1})``, on the bootstrap rows
-        ``[n_v, N]`` and the atoms at the stored ``(s_j, a_j)`` on the steps ``[n_q, N]``, in one pass of the target
-        critics.
-        """
-        data = batch.data
-        next_actions, entropy = self._bootstrap_actions(batch, plan.v_index)
-        observations, actions = take_rows(data.next_observations, plan.v_index), next_actions
-        if plan.q_index is not None:  # (th.cat also joins DictObs, key by key)
-            observations = th.cat([cast(th.Tensor, observations), cast(th.Tensor, take_rows(data.observations, plan.q_index))])
-            actions = th.cat([actions, cast(th.Tensor, take_rows(data.actions, plan.q_index))])
-        atoms = self._target_atoms(cast(th.Tensor, observations), actions)
-        n_bootstrap = next_actions.shape[0]
-        bootstrap = atoms[:n_bootstrap] if entropy is None else atoms[:n_bootstrap] + entropy.reshape(-1, 1)
-        return bootstrap, None if plan.q_index is None else atoms[n_bootstrap:]
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """As :meth:`sb3_contrib.TQC.train`, except the target atoms come from :meth:`_multistep_target`."""
