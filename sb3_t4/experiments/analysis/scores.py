@@ -1,6 +1,7 @@
 """
 Scores of one run (final, AUC, early budgets) and their aggregates over runs and tasks: IQM, median, mean and
-optimality gap (rliable's metrics) with stratified-bootstrap CIs, the probability of improvement, bootstrap means.
+optimality gap (rliable's metrics) with rliable's stratified-bootstrap interval estimates, the probability of
+improvement, bootstrap means.
 """
 
 from __future__ import annotations
@@ -96,30 +97,33 @@ def stratified_bootstrap_ci(
     func: Callable[..., Any], *matrices: np.ndarray, reps: int = 2000, seed: int = 0, size: float = 0.95
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    ``func(*matrices)`` and its percentile CI under the stratified bootstrap of rliable (Agarwal et al., 2021):
-    each replicate resamples, with replacement and independently for every matrix and every task (column), the
-    runs (rows) of that task. One run per task: every replicate equals the data, so the CI is the point.
+    ``func(*matrices)`` and its percentile CI under rliable's stratified bootstrap (Agarwal et al., 2021), computed by
+    ``rliable.library.get_interval_estimates``: each replicate resamples, with replacement and independently for
+    every matrix and every task (column), the runs (rows) of that task (``StratifiedBootstrap`` for one matrix,
+    ``StratifiedIndependentBootstrap`` for several). One run per task: every replicate equals the data, so the CI is
+    the point.
 
-    Equivalent to ``rliable.library.get_interval_estimates(..., method="percentile")`` (``StratifiedBootstrap`` for
-    one matrix, ``StratifiedIndependentBootstrap`` for several). Written here because rliable 1.2's ``library`` needs
-    ``arch``, and neither arch 7 (import fails with pandas 3) nor arch 8 (no ``random_state`` argument) works with it.
+    rliable draws its resamples from NumPy's global generator (not from its ``random_state`` argument), so the
+    global generator is seeded with ``seed`` for the call and restored afterwards: the same data and seed give the
+    same interval, and the caller's random state is left as it was.
 
     :param matrices: ``[n_runs, n_tasks, ...]`` arrays (the number of runs may differ between matrices)
     :return: point (``func`` of the data), lower and upper bounds
     """
-    rng = np.random.default_rng(seed)
-    point = np.asarray(func(*matrices), dtype=float)
-    replicates = np.empty((reps, *point.shape))
-    for r in range(reps):
-        resampled = []
-        for matrix in matrices:
-            n_runs, n_tasks = matrix.shape[:2]
-            rows = rng.integers(0, n_runs, size=(n_runs, n_tasks))
-            resampled.append(np.take_along_axis(matrix, rows.reshape(n_runs, n_tasks, *([1] * (matrix.ndim - 2))), axis=0))
-        replicates[r] = func(*resampled)
-    tail = 100 * (1 - size) / 2
-    low, high = np.percentile(replicates, [tail, 100 - tail], axis=0)
-    return point, low, high
+    from rliable import library
+
+    scores = matrices[0] if len(matrices) == 1 else list(matrices)
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        points, intervals = library.get_interval_estimates(
+            {"x": scores}, func, method="percentile", reps=reps, confidence_interval_size=size
+        )
+    finally:
+        np.random.set_state(state)
+    point = np.asarray(points["x"], dtype=float)
+    interval = np.asarray(intervals["x"], dtype=float).reshape(2, *point.shape)  # [low; high]
+    return point, interval[0], interval[1]
 
 
 def aggregate_scores(
