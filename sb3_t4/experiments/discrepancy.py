@@ -16,7 +16,7 @@ are comparable). The distance of a pair is the L2 distance of its two embedded n
 The paper does not define its normalisation ("normalized L2 distances", "well below half of the maximum
 discrepancy"), so several are reported (see :data:`NORMALISATIONS`), together with two other embeddings (the PCA fitted
 on pi's next states only, and the 11 standardised dimensions without PCA) to show how much the figures depend on these
-choices.
+choices. For example::
 
     python -m sb3_t4.experiments discrepancy --model logs/sac_t4/Hopper-v5_1 --behaviours uniform pi \\
         logs/sac_t4/Hopper-v5_1/rl_model_20000_steps.zip --out benchmarks/discrepancy

@@ -4,7 +4,7 @@ Section 4 diagnostics on finite MDPs: state-level disagreement ``d(s)``, the ove
 time, the mixing time of ``P^beta``, and T4's truncation length.
 
 State chains. An episodic MDP gives a Markov chain on its live states by *restarting*:
-a transition that ends the episode moves to a state drawn from the initial distribution,
+a transition that ends the episode moves to a state drawn from the initial distribution::
 
     P^pi(s, s') = sum_a pi(a|s) (P(s'|s, a) + P(end|s, a) P_0(s')),
 
@@ -106,7 +106,7 @@ def expected_disagreement(behaviour: np.ndarray, target: np.ndarray, kind: str =
     ``[S]`` mean proxy under the behaviour action, ``E_{a ~ beta(.|s)}[p(s, a)]``.
 
     For ``"coupling"`` this is exactly the action-level TV; for ``"paper"`` it is
-    ``1 - sum_a beta(a|s) min(beta(a|s), pi(a|s)) >= `` the action-level TV.
+    ``1 - sum_a beta(a|s) min(beta(a|s), pi(a|s))``, at least the action-level TV.
     """
     return (np.asarray(behaviour) * disagreement_probabilities(behaviour, target, kind)).sum(axis=1)
 
