@@ -9,7 +9,8 @@ real: the tests kill the process that runs a run (a Ray worker, a submitit job) 
 
 Clusters of real ``ray start`` nodes (one CPU each, on this machine, with a token file of the test's own) check what a
 local instance cannot: that a run holds its CPU until it ends, that the loss of a worker node costs a retry only, that a
-driver without the cluster's token stops with one line, and that the README's commands make a cluster the driver joins.
+driver without the cluster's token stops with one line, and that the cluster page's commands (docs/guide/cluster.rst)
+make a cluster the driver joins.
 
 CI (``-m "not slow"``) runs the layout, retry, failure, progress-actor, refused-token, tuning and error tests; the
 interrupted drivers, the driver that starts its own Ray instance, tuning on Ray and the two-node clusters start more
@@ -667,22 +668,28 @@ def test_losing_the_worker_node_costs_its_run_a_retry_only(tmp_path, cluster):
         assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1
 
 
-def readme_ray_commands() -> list[str]:
-    """The commands of the README's Ray block (comments and the pip line left out)."""
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = text.split("**Ray.**", 1)[1].split("```bash\n", 1)[1].split("```", 1)[0]
-    return [line.split("#", 1)[0].strip() for line in block.splitlines() if line.startswith(("ray ", "python -m "))]
+def cluster_page_ray_commands() -> list[str]:
+    """The commands of the Ray block of the cluster page, docs/guide/cluster.rst (comments and the pip line left out)."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "guide" / "cluster.rst").read_text()
+    section = text.split("\nRay\n---\n", 1)[1]
+    block = section.split(".. code-block:: bash\n\n", 1)[1]
+    lines = []
+    for line in block.splitlines():
+        if line and not line.startswith("   "):
+            break  # the end of the indented block
+        lines.append(line[3:])
+    return [line.split("#", 1)[0].strip() for line in lines if line.startswith(("ray ", "python -m "))]
 
 
 @pytest.mark.slow
 def test_readme_cluster_commands_make_a_cluster_the_driver_joins(tmp_path):
     """
-    The README's commands, each machine (head, worker, driver) a home directory of its own: the token made on the head
+    The cluster page's commands, each machine (head, worker, driver) a home directory of its own: the token made on the head
     node, a worker node refused without it, then a copy of it on the worker and the driver's machine. As written but for
     HEAD_HOST (127.0.0.1), the port (a free one), the options that let two nodes share this machine (one CPU each, their
     own temporary directory, no dashboard), and a one-run preset instead of paper.
     """
-    generate, head, worker, run = readme_ray_commands()
+    generate, head, worker, run = cluster_page_ray_commands()
     assert generate == "ray get-auth-token --generate", generate
     homes = {name: tmp_path / name for name in ("head", "worker", "driver")}
     envs = {name: cluster_env(home) for name, home in homes.items()}
