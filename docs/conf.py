@@ -49,7 +49,7 @@ templates_path: list[str] = []
 # Markdown (the operator contract and the changelog): $...$ math, anchors for ##/### headings
 myst_enable_extensions = ["dollarmath"]
 myst_heading_anchors = 3
-# The rendered benchmark reports (docs/reports/) link to files beside them in the repository (CSV files, the
+# The rendered benchmark reports (docs/benchmarks/) link to files beside them in the repository (CSV files, the
 # README of another benchmark folder) that are not pages of this site: such a link stays plain text
 suppress_warnings = ["myst.xref_missing"]
 

@@ -101,7 +101,7 @@ def test_readme_links_to_pages_that_exist():
 
 
 def test_every_committed_report_is_rendered():
-    reports = {path.read_text().split("\n", 1)[0] for path in (DOCS / "reports").glob("*.md")}
+    reports = {path.read_text().split("\n", 1)[0] for path in (DOCS / "benchmarks").glob("*.md")}
     for report in (
         "quick/report.md",
         "hopper/report.md",
