@@ -34,7 +34,11 @@ class DQNMultiStep(DiscreteMultiStepMixin, DQN):
     :param operator: Name of a registered operator or a :class:`~sb3_t4.operators.TraceOperator`
     :param cap_length: ``K``, the maximum segment length (default 5)
     :param lambda_: Trace decay in [0, 1] (default 0.7; the paper's Atari runs use 1)
-    :param disagreement: T4's disagreement proxy: ``"paper"`` (Eq. 16) or ``"coupling"``
+    :param operator_kwargs: The operator's own options (T4: ``dict(disagreement="paper")``, the default, or
+        ``dict(disagreement="coupling")``); ``disagreement=`` itself, sb3_t4 0.1.0's argument, is deprecated
+    :param chunk_length: ``C``, sequence sampling (default 1, independent segments): a batch is drawn as chunks of
+        ``C`` consecutive starts and the target inputs are evaluated once per stored step (docs/operators.md,
+        section 1)
 
     The remaining parameters are DQN's, unchanged (see :class:`stable_baselines3.DQN`),
     except ``n_steps``, which must stay 1, and ``replay_buffer_class``, which must be a

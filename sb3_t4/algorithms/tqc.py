@@ -44,7 +44,10 @@ class TQCMultiStep(SoftActorMixin, TQC):
     :param cap_length: ``K``, the maximum segment length (default 5, the paper's Table 3)
     :param lambda_: Trace decay in [0, 1] (default 0.7, the paper's Table 3; ignored by ``one_step`` and ``nstep``)
     :param operator_kwargs: The operator's own options (T4: ``dict(disagreement="paper")``, the default, or
-        ``dict(disagreement="coupling")``)
+        ``dict(disagreement="coupling")``); ``disagreement=`` itself, sb3_t4 0.1.0's argument, is deprecated
+    :param chunk_length: ``C``, sequence sampling (default 1, independent segments): a batch is drawn as chunks of
+        ``C`` consecutive starts and the target inputs are evaluated once per stored step (docs/operators.md,
+        section 1)
 
     The remaining parameters are TQC's, unchanged (see :class:`sb3_contrib.TQC`), except ``n_steps``, which must
     stay 1 (use ``operator="nstep"`` instead), and ``replay_buffer_class``, which must be a
