@@ -164,7 +164,7 @@ def report(groups: dict[tuple[str, int, int], list[Row]], args: argparse.Namespa
         "ratio left if everything but that target-network work were free (module docstring)",
         "- goals (batch 256, same optimizer): SAC t4 and retrace <= 1.2 at K = 5 and <= 1.5 at K = 20; TD3 <= 1.3 and "
         "<= 1.7 (t4 coupling held to t4's goal); met is judged on the env-step ratio and on the gradient-step ratio",
-        f"- total wall time: {elapsed / 60:.1f} min; the machine was shared (see the note below the tables)",
+        f"- total wall time: {elapsed / 60:.1f} min{'; ' + args.note if args.note else ''}",
         "",
     ]
     for (algo, batch_size, k), group in groups.items():
@@ -264,6 +264,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile-steps", type=int, default=30)
     parser.add_argument("--out", default="benchmarks/speed.md")
     parser.add_argument("--csv", default="benchmarks/speed_chunks.csv")
+    parser.add_argument("--note", default="", help="the machine's conditions during the run, for the report")
     args = parser.parse_args(argv)
     command = "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
     th.set_num_threads(args.threads)
