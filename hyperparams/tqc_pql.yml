@@ -2,12 +2,14 @@
 #   python -m rl_zoo3.train --algo tqc_pql --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8.
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are TQCMultiStep arguments; the rest is sb3-contrib's TQC.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are TQCMultiStep arguments; the rest is sb3-contrib's TQC.
 #
 # Every entry is the zoo's own tqc.yml entry (rl_zoo3 2.9) plus the trace parameters, so that a run differs from
 # --algo tqc (one-step TQC) by the critic target only:
 #   cap_length: 5    the segment length K, the paper's MuJoCo value (Table 3);
-#   lambda_: 0.7     the paper's MuJoCo value (Table 3).
+#   lambda_: 0.7     the paper's MuJoCo value (Table 3);
+#   chunk_length: 1  independent segments (sequence sampling off).
 # Where this file differs from the zoo's tqc.yml:
 #   - the MuJoCo tasks are the Gymnasium 1.x -v5 ones (the zoo lists HalfCheetah-v4, ...; -v5 is what every other
 #     sb3_t4 YAML targets, and Gymnasium 1.x warns that -v4 is out of date); the settings are the zoo's -v4 ones;
@@ -25,6 +27,7 @@ HalfCheetah-v5: &mujoco-defaults
   learning_starts: 10000
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 Ant-v5:
@@ -53,6 +56,7 @@ Pendulum-v1:
   learning_rate: !!float 1e-3
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 LunarLanderContinuous-v3:
@@ -70,6 +74,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 BipedalWalkerHardcore-v3:
@@ -87,6 +92,7 @@ BipedalWalkerHardcore-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
 
 # Environments not listed above
@@ -95,4 +101,5 @@ default:
   policy: 'MlpPolicy'
   operator: 'pql'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7

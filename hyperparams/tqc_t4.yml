@@ -2,12 +2,14 @@
 #   python -m rl_zoo3.train --algo tqc_t4 --env Walker2d-v5
 # Shipped inside the sb3_t4 package; an explicit -conf FILE still wins, and -params KEY:VALUE overrides
 # any key, e.g. -params lambda_:0.9 cap_length:8 operator_kwargs:"dict(disagreement='coupling')".
-# operator, cap_length, lambda_ and operator_kwargs (the operator's own options) are TQCMultiStep arguments; the rest is sb3-contrib's TQC.
+# operator, cap_length, lambda_, operator_kwargs (the operator's own options) and chunk_length (sequence sampling:
+# C consecutive starts per chunk, each stored step's target inputs evaluated once) are TQCMultiStep arguments; the rest is sb3-contrib's TQC.
 #
 # Every entry is the zoo's own tqc.yml entry (rl_zoo3 2.9) plus the trace parameters, so that a run differs from
 # --algo tqc (one-step TQC) by the critic target only:
 #   cap_length: 5    the segment length K, the paper's MuJoCo value (Table 3);
-#   lambda_: 0.7     the paper's MuJoCo value (Table 3).
+#   lambda_: 0.7     the paper's MuJoCo value (Table 3);
+#   chunk_length: 1  independent segments (sequence sampling off).
 # Where this file differs from the zoo's tqc.yml:
 #   - the MuJoCo tasks are the Gymnasium 1.x -v5 ones (the zoo lists HalfCheetah-v4, ...; -v5 is what every other
 #     sb3_t4 YAML targets, and Gymnasium 1.x warns that -v4 is out of date); the settings are the zoo's -v4 ones;
@@ -25,6 +27,7 @@ HalfCheetah-v5: &mujoco-defaults
   learning_starts: 10000
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -54,6 +57,7 @@ Pendulum-v1:
   learning_rate: !!float 1e-3
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -72,6 +76,7 @@ LunarLanderContinuous-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -90,6 +95,7 @@ BipedalWalkerHardcore-v3:
   policy_kwargs: "dict(net_arch=[400, 300])"
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)
 
@@ -99,5 +105,6 @@ default:
   policy: 'MlpPolicy'
   operator: 't4'
   cap_length: 5
+  chunk_length: 1
   lambda_: 0.7
   # operator_kwargs: {disagreement: 'coupling'}  # T4's own option; its default is the paper's proxy (Eq. 16)

@@ -254,6 +254,7 @@ def test_tqc_yaml_is_the_zoos_plus_the_trace_parameters(algo):
         zoo_entry = zoo_config[env_id.replace("-v5", "-v4") if env_id in mujoco else env_id]
         assert {key: value for key, value in entry.items() if key not in TRACE_KEYS} == zoo_entry, env_id
         assert (entry["operator"], entry["cap_length"], entry["lambda_"]) == (zoo_algo.operator, 5, 0.7), env_id
+        assert entry["chunk_length"] == 1, env_id
         assert "operator_kwargs" not in entry and not entry.get("use_sde", False)
     assert config["Hopper-v5"]["top_quantiles_to_drop_per_net"] == 5 and config["Swimmer-v5"]["gamma"] == 0.999
     if zoo_algo.operator == "t4":  # T4's own option is shown where it would be set
