@@ -390,15 +390,22 @@ def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
     walker = presets.get_preset("walker")
     (budget,) = walker.envs
     assert (budget.env, budget.steps, budget.eval_freq, budget.eval_episodes) == ("Walker2d-v5", 100_000, 5_000, 10)
-    assert {v.name for v in walker.variants} == {"sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling"}
-    assert walker.seeds == (0, 1, 2, 3, 4) and walker.t4 == ("sac_t4", "sac_t4_coupling")
+    first = {"sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling"}  # the runs of the preset's commit, 60ded34
+    later = {f"sac_t4_k20_c{presets.CHUNK_LENGTH}", "tqc", "tqc_t4"}
+    assert {v.name for v in walker.variants} == first | later
+    assert walker.seeds == (0, 1, 2, 3, 4)
+    assert walker.t4 == ("sac_t4", "sac_t4_coupling", f"sac_t4_k20_c{presets.CHUNK_LENGTH}", "tqc_t4")
     assert set(walker.t4) | set(walker.baselines) == {v.name for v in walker.variants}
     assert dict(budget.params) == dict(presets.HOPPER_BUDGET.params)  # fused Adam for every variant, as on Hopper
     commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(walker) if spec.seed == 0}
     assert commands["sac_t4_coupling"][commands["sac_t4_coupling"].index("--algo") + 1] == "sac_t4"
     assert "operator_kwargs:dict(disagreement='coupling')" in commands["sac_t4_coupling"] and "n_steps:5" in commands["sac_n5"]
-    cost = presets.estimate_cost(walker)
+    chunked = commands[f"sac_t4_k20_c{presets.CHUNK_LENGTH}"]
+    assert "cap_length:20" in chunked and f"chunk_length:{presets.CHUNK_LENGTH}" in chunked
+    assert commands["tqc"][commands["tqc"].index("--algo") + 1] == "tqc"
+    cost = presets.estimate_cost(walker.select(variants=sorted(first)))
     assert cost["runs"] == 25 and 6 < cost["core_hours"] < 11
+    assert presets.estimate_cost(walker)["runs"] == 40
 
 
 def test_hopper_chunks_preset_pairs_each_chunked_t4_with_its_independent_twin():

@@ -318,19 +318,33 @@ HOPPER_CHUNKS = Preset(
 #: the sparse preset's variants (the paper's Figure 4 comparison without Retrace, which Hopper already covers).
 WALKER_VARIANTS = ("sac", "sac_n5", "sac_pql", "sac_t4", "sac_t4_coupling")
 
+#: The walker variants that later features added (run by a commit that has them): SAC-T4 at K = 20 with sequence
+#: sampling at the recommended chunk length, one-step TQC (sb3-contrib, the zoo's own) and TQC-T4.
+WALKER_LATER = (
+    Variant(
+        f"sac_t4_k20_c{CHUNK_LENGTH}",
+        "sac_t4",
+        _params(cap_length="20", chunk_length=str(CHUNK_LENGTH)),
+        label=f"SAC-T4 K=20 C={CHUNK_LENGTH}",
+    ),
+    Variant("tqc", "tqc", label="TQC"),
+    Variant("tqc_t4", "tqc_t4", label="TQC-T4"),
+)
+
 WALKER = Preset(
     name="walker",
     description=(
         "The mission's task at the sample-efficiency budget: Walker2d-v5 with the packaged MuJoCo hyperparameters "
         "(Tables 2-3: batch 100, lr 1e-3, learning_starts 10000, K=5, lambda 0.7), 100k env steps, 5 seeds, evaluation "
-        "every 5k steps (10 episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-T4 with each proxy; every "
-        "variant with torch's fused Adam."
+        "every 5k steps (10 episodes); one-step SAC, SB3's SAC n_steps=5, SAC-PQL, SAC-T4 with each proxy, then "
+        f"SAC-T4 at K=20 with chunks of {CHUNK_LENGTH}, one-step TQC and TQC-T4 (the zoo's TQC settings, tqc_t4.yml); "
+        "every variant with torch's fused Adam."
     ),
-    variants=tuple(v for v in _operators("sac") if v.name in WALKER_VARIANTS),
+    variants=(*(v for v in _operators("sac") if v.name in WALKER_VARIANTS), *WALKER_LATER),
     envs=(dataclasses.replace(HOPPER_BUDGET, env="Walker2d-v5", steps=100_000, eval_freq=5_000, eval_episodes=10),),
     seeds=(0, 1, 2, 3, 4),
-    t4=("sac_t4", "sac_t4_coupling"),
-    baselines=("sac", "sac_n5", "sac_pql"),
+    t4=("sac_t4", "sac_t4_coupling", f"sac_t4_k20_c{CHUNK_LENGTH}", "tqc_t4"),
+    baselines=("sac", "sac_n5", "sac_pql", "tqc"),
 )
 
 
