@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> float:
     parser.add_argument("--steps", type=int, default=10_000, help="environment steps")
     parser.add_argument("--cap-length", type=int, default=5)
     parser.add_argument("--lambda", dest="lambda_", type=float, default=0.7)
+    parser.add_argument(
+        "--chunk-length", type=int, default=1, help="sequence sampling: starts per chunk (default 1, independent segments)"
+    )
     parser.add_argument("--disagreement", default=None, choices=DISAGREEMENTS, help="T4's proxy (default: paper)")
     parser.add_argument(
         "--operator-option",
@@ -70,6 +73,7 @@ def main(argv: list[str] | None = None) -> float:
             cap_length=args.cap_length,
             lambda_=args.lambda_,
             operator_kwargs=operator_kwargs,
+            chunk_length=args.chunk_length,
             learning_rate=args.learning_rate,
             seed=args.seed,
             verbose=0,

@@ -647,7 +647,9 @@ def test_command_line_passes_operator_options_and_refuses_bad_ones_in_one_line(c
 
     common = ["--env", "Pendulum-v1", "--steps", "60", "--eval-episodes", "1", "--no-progress"]
     assert math.isfinite(main([*common, "--operator-option", "disagreement=coupling"]))
+    assert math.isfinite(main([*common, "--chunk-length", "4"]))
     for bad, message in (
+        (["--chunk-length", "0"], "chunk_length must be an integer >= 1"),
         (["--operator", "retrace", "--operator-option", "disagreement=paper"], "'retrace' does not take 'disagreement'"),
         (["--operator-option", "disagreement"], "--operator-option expects NAME=VALUE"),
         (["--operator-option", "disagreement=tv"], "Unknown disagreement 'tv'"),
