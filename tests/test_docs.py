@@ -111,5 +111,6 @@ def test_every_committed_report_is_rendered():
         "tabular/summary.md",
         "tabular/theorem1.md",
         "walker/README.md",
+        "hopper-chunks/README.md",
     ):
         assert f"```{{include}} ../../benchmarks/{report}" in reports, report
