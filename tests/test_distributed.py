@@ -135,8 +135,11 @@ def assert_same_run(folder: Path, reference: Path, spec: RunSpec) -> None:
 
 
 def zoo_processes(under: Path, algo: str | None = None, include_broken: bool = False) -> list[tuple[int, int]]:
-    """(pid, parent pid) of the live zoo processes of ``algo`` (not the broken variant, unless ``include_broken``) whose
-    working directory is ``under`` or below it."""
+    """
+    (pid, parent pid) of the live zoo runs of ``algo`` (not the broken variant, unless ``include_broken``) whose working
+    directory is ``under`` or below it. A zoo process whose parent is one is left out: a zoo process forks now and then
+    (a child that runs a command), and until the child's exec it shows its parent's command line.
+    """
     found = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -153,7 +156,8 @@ def zoo_processes(under: Path, algo: str | None = None, include_broken: bool = F
             continue
         if state != "Z" and (cwd == under or under in cwd.parents):
             found.append((int(entry.name), int(parent)))
-    return found
+    pids = {pid for pid, _ in found}
+    return [(pid, parent) for pid, parent in found if parent not in pids]
 
 
 def alive(pid: int) -> bool:
@@ -295,7 +299,8 @@ def training_spans(log_dir: Path) -> list[tuple[float, float]]:
 
 
 class ZooCounter:
-    """The most zoo processes whose working directory is under ``under`` alive at once, sampled in a thread."""
+    """The most zoo runs whose working directory is under ``under`` alive at once (:func:`zoo_processes`), sampled in a
+    thread."""
 
     def __init__(self, under: Path):
         self.under, self.most, self.done = under, 0, threading.Event()

@@ -329,6 +329,11 @@ class RayBackend(Backend):
         if cpus < self.cpus_per_run:
             say(f"warning: the cluster has {cpus:g} CPU(s) now, fewer than --cpus-per-run {self.cpus_per_run}")
         self._progress_actor()
+        try:  # the actor up before the first task: a task's reports to an actor still starting wait in its own worker,
+            # and die with it if that worker is lost (its first attempt would then go unseen)
+            ray.get(self.progress.snapshot.remote(), timeout=self.progress_timeout)
+        except Exception:  # not up yet: progress is best effort, the grid goes on
+            pass
         self.task = ray.remote(_ray_run).options(num_cpus=self.cpus_per_run, max_retries=self.retries, retry_exceptions=False)
 
     def _progress_actor(self) -> Any:
