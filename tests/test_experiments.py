@@ -522,3 +522,29 @@ def test_spec_mismatch_is_refused(tmp_path):
         is_done(folder, spec)
     (folder / DONE).write_text(json.dumps(spec.record()))
     assert is_done(folder, RunSpec(spec.preset, spec.variant, spec.budget, spec.seed))
+
+
+def test_chunked_variants_are_compared_with_their_independent_twins(tmp_path):
+    """The hopper-chunks layout: four T4 variants (K = 5 and 20, C = 1 and 8). Each chunked variant is compared with the
+    twin of its K and C = 1, in a section of its own; the cap ablation reads the independent runs only."""
+    root = tmp_path / "logs"
+    finals = {(5, 1): 0.4, (5, 8): 0.6, (20, 1): 0.5, (20, 8): 0.3}
+    for (cap, chunk), final in finals.items():
+        config = {"operator": "t4", "cap_length": cap, "chunk_length": chunk}
+        for seed in range(3):
+            returns = returns_of((final + 0.01 * seed) * RAMP, HOPPER)
+            fake_run(root, f"sac_t4_k{cap}_c{chunk}", "sac_t4", "Hopper-v5", seed, returns, config=config)
+    out = tmp_path / "out"
+    result = analysis.analyze(root, out, reps=100, command="chunks")
+    pairs = {key.split(": ")[1] for key in result["poi"]}
+    assert pairs == {"sac_t4_k5_c8 > sac_t4_k5_c1", "sac_t4_k20_c8 > sac_t4_k20_c1"}
+    assert result["poi"]["final: sac_t4_k5_c8 > sac_t4_k5_c1"][0] == 1.0  # 0.6 against 0.4 on every seed
+    assert result["poi"]["auc: sac_t4_k20_c8 > sac_t4_k20_c1"][0] == 0.0
+    rows = pd.read_csv(out / "probability_of_improvement.csv", comment="#")
+    assert set(rows.kind) == {"chunks"}
+    report = (out / "report.md").read_text()
+    assert "## Probability of improvement of sequence sampling over independent segments" in report
+    assert "Probability of improvement of T4 over each baseline" not in report
+    ablation = {(r["cap_length"], r["n_seeds"]) for r in result["ablation"]}
+    assert ablation == {(5, 3), (20, 3)}  # the C = 1 runs only (3 seeds each, not 6)
+    assert sorted(r["final"] for r in result["ablation"]) == pytest.approx([0.41, 0.51])  # seed means

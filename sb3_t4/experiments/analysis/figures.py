@@ -110,7 +110,7 @@ def iqm_curve_figure(ctx: Context, rows: list[dict[str, Any]], budgets: str) -> 
 
 
 def probability_of_improvement_figure(ctx: Context) -> None:
-    """P(T4 better) with its CI for every comparison, one panel per score."""
+    """P(X > Y) with its CI for every comparison (T4 against a baseline, chunked against its twin), one panel per score."""
     plt = _plt()
     shown_scores = list(dict.fromkeys(row["score"] for row in ctx.poi_rows))
     figure, axes = plt.subplots(
@@ -129,7 +129,7 @@ def probability_of_improvement_figure(ctx: Context) -> None:
         ax.set_xlim(-0.02, 1.02)
         ax.set_yticks(range(len(rows)))
         ax.set_yticklabels([f"{ctx.labels[r['x']]} > {ctx.labels[r['y']]}" for r in rows], fontsize=7)
-        ax.set_title(f"P(T4 better), {score} score, 95% CI", fontsize=9)
+        ax.set_title(f"P(X better than Y), {score} score, 95% CI", fontsize=9)
     figure.tight_layout(rect=(0, 0.1, 1, 1))
     ctx.writer.png(figure, "probability_of_improvement.png")
 

@@ -13,7 +13,7 @@ import numpy as np
 from sb3_t4.experiments.runner import DONE
 from sb3_t4.operators import OPERATORS
 
-__all__ = ["TRACE_TAGS", "Run", "is_t4", "load_runs", "ordered_variants", "wall_clock"]
+__all__ = ["TRACE_TAGS", "Run", "independent_twin", "is_t4", "load_runs", "ordered_variants", "wall_clock"]
 
 TRACE_TAGS = ("train/trace_length", "train/trace_coef", "train/disagreement")
 #: Report order of the critic targets that are not registered operators (before every operator but one-step).
@@ -60,6 +60,11 @@ class Run:
         if "operator" in self.config:
             return int(self.config.get("cap_length", 5))
         return int(self.config.get("n_steps", 1))
+
+    @property
+    def chunk_length(self) -> int:
+        """``C``, the chunk length of sequence sampling (1: independent segments, and every run made before it)."""
+        return int(self.config.get("chunk_length", 1))
 
     @property
     def backbone(self) -> str:
@@ -182,6 +187,22 @@ def ordered_variants(runs: list[Run]) -> list[str]:
             (run.backbone, operator_rank(run.operator), run.cap_length, run.disagreement != "paper", run.variant),
         )
     return sorted(first, key=lambda v: first[v])
+
+
+def independent_twin(runs: list[Run], variant: str) -> str | None:
+    """
+    For a variant run with sequence sampling (``chunk_length > 1``), the variant that differs from it only in using
+    independent segments (same backbone, target, cap length and operator options, ``chunk_length`` 1); ``None`` for
+    any other variant or when no such twin was run.
+    """
+    run = next(r for r in runs if r.variant == variant)
+    if run.chunk_length == 1:
+        return None
+    key = (run.backbone, run.operator, run.cap_length, run.operator_kwargs)
+    for other in runs:
+        if other.chunk_length == 1 and (other.backbone, other.operator, other.cap_length, other.operator_kwargs) == key:
+            return other.variant
+    return None
 
 
 def is_t4(runs: list[Run], variant: str) -> bool:

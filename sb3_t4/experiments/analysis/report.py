@@ -21,7 +21,7 @@ import numpy as np
 
 from sb3_t4.experiments.analysis import figures
 from sb3_t4.experiments.analysis.context import Context, Writer
-from sb3_t4.experiments.analysis.loading import TRACE_TAGS, Run, is_t4, load_runs, ordered_variants
+from sb3_t4.experiments.analysis.loading import TRACE_TAGS, Run, independent_twin, is_t4, load_runs, ordered_variants
 from sb3_t4.experiments.analysis.scores import (
     SCORES,
     STATISTICS,
@@ -330,23 +330,44 @@ def iqm_curve_section(ctx: Context) -> None:
     figures.iqm_curve_figure(ctx, rows, budgets)
 
 
+def comparison_pairs(ctx: Context) -> list[tuple[str, str, str]]:
+    """
+    The ``(x, y, kind)`` pairs whose P(x > y) the report gives: every T4 variant against every baseline of its backbone
+    (``kind`` ``"t4"``), then every variant run with sequence sampling against its independent twin
+    (:func:`~sb3_t4.experiments.analysis.loading.independent_twin`; ``kind`` ``"chunks"``).
+    """
+    compared = [v for v in ctx.variants if v in ctx.seeds_used]
+    backbone = {v: ctx.group(variant=v)[0].backbone for v in compared}
+    pairs = [
+        (t4, base, "t4")
+        for t4 in compared
+        if is_t4(ctx.runs, t4)
+        for base in compared
+        if not is_t4(ctx.runs, base) and backbone[base] == backbone[t4]
+    ]
+    for variant in compared:
+        twin = independent_twin(ctx.runs, variant)
+        if twin is not None and twin in compared:
+            pairs.append((variant, twin, "chunks"))
+    return pairs
+
+
 def probability_of_improvement_section(ctx: Context) -> None:
-    """P(T4 variant > baseline) on the final, AUC and 50%-budget scores, for each pair of the same backbone."""
+    """
+    P(x > y) on the final, AUC and 50%-budget scores for each pair of :func:`comparison_pairs`: T4 against each
+    baseline of the same backbone, and a chunked variant against its independent twin.
+    """
     ctx.result["poi"] = {}
     if not ctx.matrices:
         return
     from rliable import metrics
 
-    t4_variants = [v for v in ctx.variants if is_t4(ctx.runs, v) and v in ctx.seeds_used]
-    backbone = {v: ctx.group(variant=v)[0].backbone for v in ctx.variants}
+    kinds = {f"{x} > {y}": kind for x, y, kind in comparison_pairs(ctx)}
     for score in ("final", "auc", "early_50"):
         pairs, names = {}, {}
-        for t4 in t4_variants:
-            for base in ctx.variants:
-                if is_t4(ctx.runs, base) or base not in ctx.seeds_used or backbone[base] != backbone[t4]:
-                    continue
-                pairs[f"{t4} > {base}"] = (ctx.matrices[score][t4], ctx.matrices[score][base])
-                names[f"{t4} > {base}"] = (t4, base)
+        for x, y, _ in comparison_pairs(ctx):
+            pairs[f"{x} > {y}"] = (ctx.matrices[score][x], ctx.matrices[score][y])
+            names[f"{x} > {y}"] = (x, y)
         for key, (point, low, high) in probability_of_improvement(pairs, reps=ctx.reps).items():
             ctx.result["poi"][f"{score}: {key}"] = (point, low, high)
             x, y = pairs[key]
@@ -355,7 +376,8 @@ def probability_of_improvement_section(ctx: Context) -> None:
                 for j, env in enumerate(ctx.norm_envs)
             }
             x_name, y_name = names[key]
-            ctx.poi_rows.append({"score": score, "x": x_name, "y": y_name, **_ci("p_x_better", point, low, high), **per_task})
+            row = {"score": score, "kind": kinds[key], "x": x_name, "y": y_name, **_ci("p_x_better", point, low, high)}
+            ctx.poi_rows.append({**row, **per_task})
     if ctx.poi_rows:
         ctx.writer.csv("probability_of_improvement.csv", ctx.poi_rows)
         figures.probability_of_improvement_figure(ctx)
@@ -399,10 +421,15 @@ def trace_section(ctx: Context) -> None:
 
 
 def _ablation_groups(ctx: Context) -> dict[tuple[str, str, str], dict[int, list[Run]]]:
-    """``(env, backbone, operator) -> K -> runs`` for the targets run with two or more caps (T4: the paper proxy)."""
+    """
+    ``(env, backbone, operator) -> K -> runs`` for the targets run with two or more caps (T4: the paper proxy), with
+    independent segments (a run with sequence sampling is compared with its twin instead, :func:`comparison_pairs`).
+    """
     groups: dict[tuple[str, str, str], dict[int, list[Run]]] = {}
     for run in ctx.runs:
         if run.env not in ctx.references or run.operator == "one_step":  # every other target has a cap length
+            continue
+        if run.chunk_length > 1:
             continue
         if run.operator == "t4" and run.disagreement != "paper":
             continue
@@ -566,31 +593,45 @@ def aggregates_text(ctx: Context) -> None:
     ctx.report += ["### Per-env normalised scores (mean over seeds)", "", markdown_table(header, rows)]
 
 
+_POI_HEADINGS = {
+    "t4": ("Probability of improvement of T4 over each baseline (95% CI)", "T4"),
+    "chunks": ("Probability of improvement of sequence sampling over independent segments (95% CI)", "chunked"),
+}
+
+
 def probability_of_improvement_text(ctx: Context) -> None:
-    if not ctx.poi_rows:
-        return
-    ctx.report += ["", "## Probability of improvement of T4 over each baseline (95% CI)", ""]
-    ctx.report += [
-        "P(X > Y): probability that a random run of X scores above a random run of Y on a random task "
-        "(Mann-Whitney, averaged over tasks); 0.5 = no difference. A CI that contains 0.5 means the runs "
-        "cannot tell the two apart. The per-task columns are the point estimates on each task alone: a 0.5 "
-        "overall can be a win on one task and a loss on the other.",
-        "",
-    ]
-    rows = [
-        [row["score"], ctx.labels[row["x"]], ctx.labels[row["y"]], _fmt(row["p_x_better"], row["ci_low"], row["ci_high"])]
-        + [_fmt(row[f"p_{env}"]) for env in ctx.norm_envs]
-        for row in ctx.poi_rows
-    ]
-    ctx.report.append(markdown_table(["score", "X", "Y", "P(X > Y)", *[f"P on {env}" for env in ctx.norm_envs]], rows))
-    better = sum(row["ci_low"] > 0.5 for row in ctx.poi_rows)
-    worse = sum(row["ci_high"] < 0.5 for row in ctx.poi_rows)
-    ctx.report += [
-        "",
-        f"Of these {len(ctx.poi_rows)} comparisons, **{better}** have a CI entirely above 0.5 (T4 better), "
-        f"**{worse}** entirely below (T4 worse) and **{len(ctx.poi_rows) - better - worse}** contain 0.5 (the runs "
-        "cannot tell the two apart).",
-    ]
+    for kind, (heading, subject) in _POI_HEADINGS.items():
+        shown = [row for row in ctx.poi_rows if row["kind"] == kind]
+        if not shown:
+            continue
+        ctx.report += ["", f"## {heading}", ""]
+        ctx.report += [
+            "P(X > Y): probability that a random run of X scores above a random run of Y on a random task "
+            "(Mann-Whitney, averaged over tasks); 0.5 = no difference. A CI that contains 0.5 means the runs "
+            "cannot tell the two apart. The per-task columns are the point estimates on each task alone: a 0.5 "
+            "overall can be a win on one task and a loss on the other.",
+            "",
+        ]
+        if kind == "chunks":
+            ctx.report += [
+                "X is run with sequence sampling (`chunk_length` > 1), Y is its twin with independent segments "
+                "(`chunk_length` 1; the same backbone, target, cap length and operator options).",
+                "",
+            ]
+        rows = [
+            [row["score"], ctx.labels[row["x"]], ctx.labels[row["y"]], _fmt(row["p_x_better"], row["ci_low"], row["ci_high"])]
+            + [_fmt(row[f"p_{env}"]) for env in ctx.norm_envs]
+            for row in shown
+        ]
+        ctx.report.append(markdown_table(["score", "X", "Y", "P(X > Y)", *[f"P on {env}" for env in ctx.norm_envs]], rows))
+        better = sum(row["ci_low"] > 0.5 for row in shown)
+        worse = sum(row["ci_high"] < 0.5 for row in shown)
+        ctx.report += [
+            "",
+            f"Of these {len(shown)} comparisons, **{better}** have a CI entirely above 0.5 ({subject} better), "
+            f"**{worse}** entirely below ({subject} worse) and **{len(shown) - better - worse}** contain 0.5 (the runs "
+            "cannot tell the two apart).",
+        ]
 
 
 def trace_text(ctx: Context) -> None:
