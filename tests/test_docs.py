@@ -111,6 +111,6 @@ def test_every_committed_report_is_rendered():
         "tabular/summary.md",
         "tabular/theorem1.md",
         "walker/README.md",
-        "hopper-chunks/README.md",
+        "hopper-chunks/report.md",
     ):
         assert f"```{{include}} ../../benchmarks/{report}" in reports, report
