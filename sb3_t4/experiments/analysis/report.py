@@ -362,12 +362,9 @@ def probability_of_improvement_section(ctx: Context) -> None:
         return
     from rliable import metrics
 
-    kinds = {f"{x} > {y}": kind for x, y, kind in comparison_pairs(ctx)}
+    comparisons = {f"{x} > {y}": (x, y, kind) for x, y, kind in comparison_pairs(ctx)}
     for score in ("final", "auc", "early_50"):
-        pairs, names = {}, {}
-        for x, y, _ in comparison_pairs(ctx):
-            pairs[f"{x} > {y}"] = (ctx.matrices[score][x], ctx.matrices[score][y])
-            names[f"{x} > {y}"] = (x, y)
+        pairs = {key: (ctx.matrices[score][x], ctx.matrices[score][y]) for key, (x, y, _) in comparisons.items()}
         for key, (point, low, high) in probability_of_improvement(pairs, reps=ctx.reps).items():
             ctx.result["poi"][f"{score}: {key}"] = (point, low, high)
             x, y = pairs[key]
@@ -375,8 +372,8 @@ def probability_of_improvement_section(ctx: Context) -> None:
                 f"p_{env}": float(metrics.probability_of_improvement(x[:, [j]], y[:, [j]]))
                 for j, env in enumerate(ctx.norm_envs)
             }
-            x_name, y_name = names[key]
-            row = {"score": score, "kind": kinds[key], "x": x_name, "y": y_name, **_ci("p_x_better", point, low, high)}
+            x_name, y_name, kind = comparisons[key]
+            row = {"score": score, "kind": kind, "x": x_name, "y": y_name, **_ci("p_x_better", point, low, high)}
             ctx.poi_rows.append({**row, **per_task})
     if ctx.poi_rows:
         ctx.writer.csv("probability_of_improvement.csv", ctx.poi_rows)
