@@ -67,7 +67,7 @@ TINY = Preset(
     seeds=(0,),
 )
 GOOD = TINY.select(variants=["sac", "sac_t4"])
-#: The good runs, long enough (fifteen episodes) for the progress actor to be lost and remade while they go on.
+#: The good runs, fifteen episodes each: long enough to be held mid-run while the progress actor is lost and remade.
 LONG = GOOD.select(steps=3000, eval_freq=1500)
 #: The same sac run through the command line's quick preset (the folder differs by its preset only).
 CLI_RUN = [
@@ -559,7 +559,8 @@ def progress_actors() -> set[int]:
 def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, ray_address):
     """The progress actor killed (Ray restarts it), then killed for good (the driver makes a new one) while the runs go
     on: the runs, their folders and their outcomes are those of the local backend (run meanwhile); no retry, no
-    failure."""
+    failure. The zoo processes are held (SIGSTOP) while the actor is lost and remade, so that the runs span both losses
+    however fast the machine trains."""
     scratch, log_dir, reference = tmp_path / "scratch", tmp_path / "ray", tmp_path / "local"
     local = threading.Thread(target=run_preset, args=(LONG, reference), kwargs={"n_jobs": 2, "stream": io.StringIO()})
     local.start()
@@ -569,20 +570,29 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
     driver = (thread, stream, out)
     keys = [run_key(spec) for spec in plan(LONG)]
 
-    def training() -> bool:
-        return bool(started(scratch, "sac") or started(scratch, "sac_t4"))
-
     # a run's first report (0 steps, sent as its task starts) has reached the driver through the actor
     wait_for(lambda: any(key in backend.steps for key in keys), "report through the progress actor", driver=driver)
-    wait_for(training, "run training on a Ray worker", driver=driver)
-    (first,) = progress_actors()
-    os.kill(first, signal.SIGKILL)
-    (second,) = wait_for(lambda: progress_actors() - {first}, "restart of the progress actor by Ray", driver=driver)
-    assert training(), "the runs ended before the progress actor was restarted"
-    ray.kill(ray.get_actor(backend.progress_name), no_restart=True)
-    recreated = wait_for(lambda: progress_actors() - {first, second}, "progress actor recreated by the driver", driver=driver)
-    assert len(recreated) == 1
-    assert training(), "the runs ended before the progress actor was recreated"
+    wait_for(lambda: started(scratch, "sac") or started(scratch, "sac_t4"), "run training on a Ray worker", driver=driver)
+    held = [pid for pid, _ in zoo_processes(scratch)]
+    assert held, "no zoo process to hold"
+    try:
+        for pid in held:
+            os.kill(pid, signal.SIGSTOP)
+        (first,) = progress_actors()
+        os.kill(first, signal.SIGKILL)
+        (second,) = wait_for(lambda: progress_actors() - {first}, "restart of the progress actor by Ray", driver=driver)
+        ray.kill(ray.get_actor(backend.progress_name), no_restart=True)
+        recreated = wait_for(
+            lambda: progress_actors() - {first, second}, "progress actor recreated by the driver", driver=driver
+        )
+        assert len(recreated) == 1
+        assert all(alive(pid) for pid in held), "a held run ended while the progress actor was lost"
+    finally:
+        for pid in held:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
     result = finish(thread, out, stream)
     local.join(timeout=300)
     output = stream.getvalue()
