@@ -218,6 +218,40 @@ def test_report_on_synthetic_logs(synthetic):
     assert "-v2" in report and "Minari" in report and "command: pytest synthetic" in report
 
 
+def test_published_scores_are_reference_lines_on_the_step_curves_only(tmp_path, monkeypatch):
+    """Walker2d has RL Zoo's published SAC and TQC scores: a table, a CSV and dashed lines on the curves against
+    steps (none against wall-clock time, none on Hopper, which has no published score in the table)."""
+    root = tmp_path / "logs"
+    for seed in range(2):
+        for env, reference in (("Hopper-v5", HOPPER), ("Walker2d-v5", WALKER)):
+            fake_run(root, "a", "sac", env, seed, returns_of(0.5 * RAMP, reference), episode_seconds=10.0)
+    drawn: dict[str, dict[str, list[tuple[str, float]]]] = {}
+    save = analysis.context.Writer.png
+
+    def record(writer, figure, name):
+        drawn[name] = {
+            ax.get_title(): [(line.get_label(), line.get_ydata()[0]) for line in ax.get_lines() if line.get_linestyle() != "-"]
+            for ax in figure.axes
+        }
+        save(writer, figure, name)
+
+    monkeypatch.setattr(analysis.context.Writer, "png", record)
+    out = tmp_path / "out"
+    result = analysis.analyze(root, out, reps=50, command="published")
+    walker = references.published_for("Walker2d-v5")
+    assert [score.algo for score in walker] == ["sac", "tqc"] and references.published_for("Hopper-v5") == ()
+    expected = [(score.label, score.mean) for score in walker]
+    assert all("Walker2d-v3" in label and "1M steps" in label for label, _ in expected)
+    assert drawn["learning_curves.png"] == {"Hopper-v5": [], "Walker2d-v5": expected}
+    assert all(lines == [] for lines in drawn["learning_curves_wall.png"].values())
+    table = pd.read_csv(out / "published_scores.csv", comment="#")
+    assert list(table.env) == ["Walker2d-v5", "Walker2d-v5"] and list(table["mean"]) == [3863.203, 4380.72]
+    assert [row["algo"] for row in result["published"]] == ["sac", "tqc"]
+    report = (out / "report.md").read_text()
+    assert "## Published scores (reference lines)" in report
+    assert "| Walker2d-v5 | tqc | Walker2d-v3 | 4380.72 | 500.49 | 1,000,000 |" in report
+
+
 def test_truncation_length_curve_on_synthetic_logs(synthetic):
     _, out, _ = synthetic
     trace = pd.read_csv(out / "trace_length.csv", comment="#")

@@ -13,6 +13,10 @@ Reference scores for min-max normalisation, ``(score - random) / (expert - rando
   is the maximum return, 1000 (the suite's rewards lie in [0, 1] per step and its episodes last 1000 steps). It is an
   upper bound that no policy reaches on swingup_sparse or catch, whose first steps (the swing-up, the ball's fall)
   earn nothing, so a normalised score near 0.8-0.9 is already close to optimal there.
+
+Separately, :data:`PUBLISHED` holds scores that others published for a task, drawn as reference lines on the learning
+curves (not used in any normalisation): RL Zoo's ``benchmark.md`` ("Performance of trained agents": one trained agent
+per algorithm and task, its deterministic policy evaluated for about 150k steps).
 """
 
 from __future__ import annotations
@@ -21,7 +25,16 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["REFERENCES", "Reference", "measure_random", "normalise", "reference_for"]
+__all__ = [
+    "PUBLISHED",
+    "REFERENCES",
+    "Published",
+    "Reference",
+    "measure_random",
+    "normalise",
+    "published_for",
+    "reference_for",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +67,34 @@ for _task in ("cartpole-swingup_sparse", "ball_in_cup-catch"):
     REFERENCES[f"dmc-{_task}"] = Reference(None, 1000.0, "measured: uniform-random policy", _DMC_MAX)
 
 
+@dataclasses.dataclass(frozen=True)
+class Published:
+    """A published mean return of one algorithm on one version of a task, after ``steps`` training steps."""
+
+    publisher: str
+    algo: str
+    env_id: str
+    mean: float
+    std: float
+    steps: int
+    source: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.publisher} {self.algo} ({self.env_id}, {self.steps / 1e6:g}M steps)"
+
+
+_ZOO_BENCHMARK = "RL Zoo benchmark.md, trained agents (DLR-RM/rl-baselines3-zoo commit 0088472)"
+
+#: Task family -> published scores, drawn as reference lines on that task's learning curves.
+PUBLISHED: dict[str, tuple[Published, ...]] = {
+    "Walker2d": (
+        Published("RL Zoo", "sac", "Walker2d-v3", 3863.203, 254.347, 1_000_000, _ZOO_BENCHMARK),
+        Published("RL Zoo", "tqc", "Walker2d-v3", 4380.720, 500.489, 1_000_000, _ZOO_BENCHMARK),
+    ),
+}
+
+
 def family(env_id: str) -> str:
     """``"Hopper-v5"`` -> ``"Hopper"``."""
     return env_id.rsplit("-v", 1)[0]
@@ -61,6 +102,11 @@ def family(env_id: str) -> str:
 
 def reference_for(env_id: str) -> Reference | None:
     return REFERENCES.get(family(env_id))
+
+
+def published_for(env_id: str) -> tuple[Published, ...]:
+    """The published scores of ``env_id``'s task family, any version (each says its own)."""
+    return PUBLISHED.get(family(env_id), ())
 
 
 def measure_random(env_id: str, episodes: int = 100, seed: int = 0) -> tuple[float, float]:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from sb3_t4.experiments.analysis.loading import Run
+from sb3_t4.experiments.references import Published
 from sb3_t4.reporting import hardware, versions
 
 __all__ = ["Context", "Writer"]
@@ -84,6 +85,8 @@ class Context:
     result: dict[str, Any] = dataclasses.field(default_factory=dict)
     references: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     norm_envs: list[str] = dataclasses.field(default_factory=list)
+    #: env -> scores published for its task (reference lines on the learning curves against steps)
+    published: dict[str, tuple[Published, ...]] = dataclasses.field(default_factory=dict)
     #: (variant, env, seed) -> scores of the run (:func:`~sb3_t4.experiments.analysis.scores.run_scores`)
     table: dict[tuple[str, str, int], dict[str, float]] = dataclasses.field(default_factory=dict)
     score_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)

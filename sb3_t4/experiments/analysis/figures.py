@@ -50,6 +50,10 @@ def learning_curves_figure(ctx: Context, rows: list[dict[str, Any]], x: str, nam
             colour = ctx.colours[variant]
             ax.plot(xs, [row["mean"] for row in sub], label=f"{ctx.labels[variant]} (n={sub[0]['n_seeds']})", color=colour)
             ax.fill_between(xs, [row["ci_low"] for row in sub], [row["ci_high"] for row in sub], color=colour, alpha=0.15)
+        if x == "timestep":
+            for i, score in enumerate(ctx.published.get(env, ())):
+                style = ("--", ":", "-.")[i % 3]
+                ax.axhline(score.mean, color="0.35", linestyle=style, linewidth=1.0, label=score.label)
         ax.set_title(env)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("evaluation return")

@@ -33,7 +33,7 @@ from sb3_t4.experiments.analysis.scores import (
     score_matrix,
     stratified_bootstrap_ci,
 )
-from sb3_t4.experiments.references import measure_random, reference_for
+from sb3_t4.experiments.references import measure_random, published_for, reference_for
 from sb3_t4.reporting import markdown_table
 
 __all__ = ["analyze"]
@@ -165,6 +165,41 @@ def references_section(ctx: Context, random_scores: dict[str, float] | None, ran
     if missing:
         ctx.report += ["", f"No reference for {missing}: left out of the normalised aggregates."]
     ctx.norm_envs = [env for env in ctx.envs if env in ctx.references]
+    published_section(ctx)
+
+
+def published_section(ctx: Context) -> None:
+    """Scores published by others for these tasks (any version, any budget): reference lines on the learning curves."""
+    ctx.published = {env: published_for(env) for env in ctx.envs if published_for(env)}
+    if not ctx.published:
+        return
+    rows = [{"env": env, **dataclasses.asdict(score)} for env, scores in ctx.published.items() for score in scores]
+    ctx.writer.csv("published_scores.csv", rows, ["env", "publisher", "algo", "env_id", "mean", "std", "steps", "source"])
+    ctx.result["published"] = rows
+    ctx.report += ["", "## Published scores (reference lines)", ""]
+    ctx.report.append(
+        markdown_table(
+            ["drawn on", "algo", "task version", "mean return", "std", "training steps", "source"],
+            [
+                [
+                    row["env"],
+                    row["algo"],
+                    row["env_id"],
+                    _fmt(row["mean"]),
+                    _fmt(row["std"]),
+                    f"{row['steps']:,}",
+                    row["source"],
+                ]
+                for row in rows
+            ],
+        )
+    )
+    ctx.report += [
+        "",
+        "Dashed lines on the learning curves against steps. Each is one trained agent evaluated by its publisher, "
+        "for the task version and training budget in its row, which may differ from the runs here; they show where "
+        "a longer budget leads, and are not compared statistically with these runs.",
+    ]
 
 
 def scores_section(ctx: Context) -> None:
