@@ -45,6 +45,7 @@ def fake_run(
     label: str | None = None,
     episode_seconds: float | None = None,
     wall_time_s: float | None = None,
+    hardware: str | None = None,
 ) -> Path:
     """A run folder as the runner leaves it: done.json, the zoo's evaluations.npz and config.yml, optional TensorBoard."""
     folder = root / preset / variant / env / f"seed_{seed}"
@@ -68,6 +69,8 @@ def fake_run(
     }
     if wall_time_s is not None:
         record["wall_time_s"] = wall_time_s
+    if hardware is not None:
+        record.update(hardware=hardware, versions={"sb3_t4": "0.1.0"})
     (folder / DONE).write_text(json.dumps(record))
     if episode_seconds is not None:  # the training Monitor: episodes of 500 steps, each taking episode_seconds
         lines = ["#" + json.dumps({"t_start": 0.0, "env_id": env}), "r,l,t"]
@@ -328,6 +331,28 @@ def test_wall_clock_curves_wall_times_and_an_ablation_across_presets(tmp_path):
     assert set(rows) == {("sb3_nstep", 3), ("sb3_nstep", 5)}
     assert rows[("sb3_nstep", 3)]["final"] == pytest.approx(0.3) and rows[("sb3_nstep", 5)]["early_50"] == pytest.approx(0.25)
     assert rows[("sb3_nstep", 5)]["steps"] == 4000
+
+
+def test_wall_times_of_runs_on_several_machines_are_tabled_per_machine(tmp_path):
+    """Runs of one variant on two machines (as done.json records them): one table row per machine, never pooled."""
+    root = tmp_path / "logs"
+    for seed, hardware, wall in ((0, "Xeon, 2 CPU(s)", 100.0), (1, "Xeon, 2 CPU(s)", 120.0), (2, "EPYC, 2 CPU(s)", 300.0)):
+        for variant, factor in (("sac", 1.0), ("sac_t4", 1.5)):
+            returns = returns_of(0.5 * RAMP, HOPPER)
+            fake_run(root, variant, variant, "Hopper-v5", seed, returns, wall_time_s=factor * wall, hardware=hardware)
+    out = tmp_path / "out"
+    result = analysis.analyze(root, out, reps=50, command="machines")
+    machines = {row["machine"] for row in result["wall_times"]}
+    assert machines == {"Xeon, 2 CPU(s); sb3_t4 0.1.0", "EPYC, 2 CPU(s); sb3_t4 0.1.0"}
+    report = (out / "report.md").read_text()
+    assert "These runs ran on 2 machines" in report
+    assert "- M1: Xeon, 2 CPU(s); sb3_t4 0.1.0" in report and "- M2: EPYC, 2 CPU(s); sb3_t4 0.1.0" in report
+    assert "| sac | Hopper-v5 | M1 | 2 | 1.8 | 100, 120 |" in report
+    assert "| sac | Hopper-v5 | M2 | 1 | 5.0 | 300 |" in report
+    assert "| sac_t4 | Hopper-v5 | M2 | 1 | 7.5 | 450 |" in report
+    walls = pd.read_csv(out / "wall_times.csv", comment="#")
+    xeon, epyc = "Xeon, 2 CPU(s); sb3_t4 0.1.0", "EPYC, 2 CPU(s); sb3_t4 0.1.0"
+    assert list(walls[walls.variant == "sac"].sort_values("seed").machine) == [xeon, xeon, epyc]
 
 
 def short_ablation_run(root: Path, seed: int) -> None:

@@ -534,8 +534,14 @@ def cap_ablation_section(ctx: Context) -> None:
         figures.cap_ablation_figures(ctx, curves)
 
 
+def _machine(run: Run) -> str:
+    """What a run's wall time depends on besides its variant: the hardware and the package version it ran with."""
+    record = run.record
+    return f"{record.get('hardware', 'unknown hardware')}; sb3_t4 {record.get('versions', {}).get('sb3_t4', '?')}"
+
+
 def wall_time_section(ctx: Context) -> None:
-    """Every run's wall time (``done.json``) and its env steps per second (``wall_times.csv``)."""
+    """Every run's wall time (``done.json``) and its env steps per second (``wall_times.csv``), per machine."""
     rows = []
     for variant in ctx.all_variants:
         for run in sorted(ctx.group(variant=variant), key=lambda r: (r.env, r.seed)):
@@ -549,17 +555,26 @@ def wall_time_section(ctx: Context) -> None:
                     "wall_time_s": wall,
                     "steps_per_s": None if not wall else run.record["steps"] / wall,
                     "finished": run.record.get("finished", ""),
+                    "machine": _machine(run),
                 }
             )
     ctx.writer.csv("wall_times.csv", rows)
     ctx.result["wall_times"] = rows
+    machines = list(dict.fromkeys(row["machine"] for row in rows if row["wall_time_s"]))
+    names = {machine: f"M{i + 1}" for i, machine in enumerate(machines)}
     lines = []
     for variant in ctx.all_variants:
         for env in ctx.envs:
-            walls = [r["wall_time_s"] for r in rows if r["variant"] == variant and r["env"] == env and r["wall_time_s"]]
-            if walls:
-                each = ", ".join(f"{w:.0f}" for w in walls)
-                lines.append([ctx.labels[variant], env, len(walls), f"{np.mean(walls) / 60:.1f}", each])
+            for machine in machines:
+                walls = [
+                    r["wall_time_s"]
+                    for r in rows
+                    if r["variant"] == variant and r["env"] == env and r["machine"] == machine and r["wall_time_s"]
+                ]
+                if walls:
+                    each = ", ".join(f"{w:.0f}" for w in walls)
+                    row = [ctx.labels[variant], env, len(walls), f"{np.mean(walls) / 60:.1f}", each]
+                    lines.append([*row[:2], names[machine], *row[2:]] if len(machines) > 1 else row)
     if lines:
         ctx.report += ["", "## Wall time per run", ""]
         ctx.report += [
@@ -568,7 +583,17 @@ def wall_time_section(ctx: Context) -> None:
             "are in `wall_times.csv`.",
             "",
         ]
-        ctx.report.append(markdown_table(["variant", "env", "runs", "mean minutes", "seconds per run"], lines))
+        headers = ["variant", "env", "runs", "mean minutes", "seconds per run"]
+        if len(machines) > 1:
+            headers.insert(2, "machine")
+            ctx.report += [
+                f"These runs ran on {len(machines)} machines (hardware and package version, from `done.json`); "
+                "compare wall times within one machine only. The curves against wall-clock time average over the "
+                "seeds whatever their machine.",
+                "",
+            ]
+            ctx.report += [f"- {names[machine]}: {machine}" for machine in machines] + [""]
+        ctx.report.append(markdown_table(headers, lines))
 
 
 # ---------------------------------------------------------------------------------- the report's tables
