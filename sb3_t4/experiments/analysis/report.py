@@ -165,12 +165,11 @@ def references_section(ctx: Context, random_scores: dict[str, float] | None, ran
     if missing:
         ctx.report += ["", f"No reference for {missing}: left out of the normalised aggregates."]
     ctx.norm_envs = [env for env in ctx.envs if env in ctx.references]
-    published_section(ctx)
 
 
 def published_section(ctx: Context) -> None:
     """Scores published by others for these tasks (any version, any budget): reference lines on the learning curves."""
-    ctx.published = {env: published_for(env) for env in ctx.envs if published_for(env)}
+    ctx.published = {env: scores for env in ctx.envs if (scores := published_for(env))}
     if not ctx.published:
         return
     rows = [{"env": env, **dataclasses.asdict(score)} for env, scores in ctx.published.items() for score in scores]
@@ -562,15 +561,15 @@ def wall_time_section(ctx: Context) -> None:
     ctx.result["wall_times"] = rows
     machines = list(dict.fromkeys(row["machine"] for row in rows if row["wall_time_s"]))
     names = {machine: f"M{i + 1}" for i, machine in enumerate(machines)}
+    timed: dict[tuple[str, str, str], list[float]] = {}
+    for r in rows:
+        if r["wall_time_s"]:
+            timed.setdefault((r["variant"], r["env"], r["machine"]), []).append(r["wall_time_s"])
     lines = []
     for variant in ctx.all_variants:
         for env in ctx.envs:
             for machine in machines:
-                walls = [
-                    r["wall_time_s"]
-                    for r in rows
-                    if r["variant"] == variant and r["env"] == env and r["machine"] == machine and r["wall_time_s"]
-                ]
+                walls = timed.get((variant, env, machine))
                 if walls:
                     each = ", ".join(f"{w:.0f}" for w in walls)
                     row = [ctx.labels[variant], env, len(walls), f"{np.mean(walls) / 60:.1f}", each]
@@ -771,6 +770,7 @@ def analyze(
     runs_section(ctx)
     references_section(ctx, random_scores, random_episodes)
     for section in (
+        published_section,
         scores_section,
         learning_curves_section,
         aggregates_section,
