@@ -559,8 +559,8 @@ def progress_actors() -> set[int]:
 def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, ray_address):
     """The progress actor killed (Ray restarts it), then killed for good (the driver makes a new one) while the runs go
     on: the runs, their folders and their outcomes are those of the local backend (run meanwhile); no retry, no
-    failure. The zoo processes are held (SIGSTOP) while the actor is lost and remade, so that the runs span both losses
-    however fast the machine trains."""
+    failure. The zoo processes are held (SIGSTOP) from the moment they train until the actor has been lost and remade,
+    so that the runs span both losses however fast the machine trains and however late the actor comes up."""
     scratch, log_dir, reference = tmp_path / "scratch", tmp_path / "ray", tmp_path / "local"
     local = threading.Thread(target=run_preset, args=(LONG, reference), kwargs={"n_jobs": 2, "stream": io.StringIO()})
     local.start()
@@ -570,14 +570,15 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
     driver = (thread, stream, out)
     keys = [run_key(spec) for spec in plan(LONG)]
 
-    # a run's first report (0 steps, sent as its task starts) has reached the driver through the actor
-    wait_for(lambda: any(key in backend.steps for key in keys), "report through the progress actor", driver=driver)
     wait_for(lambda: started(scratch, "sac") or started(scratch, "sac_t4"), "run training on a Ray worker", driver=driver)
     held = [pid for pid, _ in zoo_processes(scratch)]
     assert held, "no zoo process to hold"
     try:
         for pid in held:
             os.kill(pid, signal.SIGSTOP)
+        # the tasks go on reporting while their zoo processes are held: a report reaches the driver through the actor
+        # (on a loaded machine the actor can come up after the runs have started)
+        wait_for(lambda: any(key in backend.steps for key in keys), "report through the progress actor", driver=driver)
         (first,) = progress_actors()
         os.kill(first, signal.SIGKILL)
         (second,) = wait_for(lambda: progress_actors() - {first}, "restart of the progress actor by Ray", driver=driver)
