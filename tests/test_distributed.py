@@ -507,6 +507,14 @@ def test_ray_runs_like_local_retries_a_lost_worker_and_reports_a_failure(tmp_pat
     counter = ZooCounter(scratch)
     thread, stream, out = in_thread(TINY, log_dir, backend)
     zoo, worker = wait_for(lambda: started(scratch, "sac_t4"), "sac_t4 to run on a Ray worker")
+    # held until the driver has seen this first attempt (through a progress actor that may come up late on a loaded
+    # machine): an attempt the driver never saw cannot be told apart from the retry
+    os.kill(zoo, signal.SIGSTOP)
+    try:
+        key = run_key(spec_of(TINY, "sac_t4"))
+        wait_for(lambda: key in backend.attempts, "the first attempt seen by the driver", driver=(thread, stream, out))
+    finally:
+        os.kill(zoo, signal.SIGCONT)
     os.kill(worker, signal.SIGKILL)  # the Ray worker process dies mid-run
     wait_for(lambda: not alive(zoo), "its zoo process to die with it", timeout=30)
     result = finish(thread, out, stream)
