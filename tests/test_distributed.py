@@ -23,6 +23,7 @@ import os
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # read when Ray is imported: the cluster on 127.0.0.1
 
+import contextlib
 import io
 import json
 import logging
@@ -37,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -344,6 +345,22 @@ def descendants(roots: set[int], table: dict[int, tuple[list[str], int]]) -> set
     return found
 
 
+@contextlib.contextmanager
+def held(pids: Iterable[int]) -> Iterator[list[int]]:
+    """The processes stopped (SIGSTOP) for the block, and continued (SIGCONT) when it is left, whichever way, those that
+    are still there. One that has gone before it could be stopped is an error: the block would not hold it."""
+    stopped: list[int] = []
+    try:
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+            stopped.append(pid)
+        yield stopped
+    finally:
+        for pid in stopped:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+
+
 def kill_all(pids: set[int]) -> None:
     for pid in pids:
         try:
@@ -509,12 +526,9 @@ def test_ray_runs_like_local_retries_a_lost_worker_and_reports_a_failure(tmp_pat
     zoo, worker = wait_for(lambda: started(scratch, "sac_t4"), "sac_t4 to run on a Ray worker")
     # held until the driver has seen this first attempt (through a progress actor that may come up late on a loaded
     # machine): an attempt the driver never saw cannot be told apart from the retry
-    os.kill(zoo, signal.SIGSTOP)
-    try:
+    with held([zoo]):
         key = run_key(spec_of(TINY, "sac_t4"))
         wait_for(lambda: key in backend.attempts, "the first attempt seen by the driver", driver=(thread, stream, out))
-    finally:
-        os.kill(zoo, signal.SIGCONT)
     os.kill(worker, signal.SIGKILL)  # the Ray worker process dies mid-run
     wait_for(lambda: not alive(zoo), "its zoo process to die with it", timeout=30)
     result = finish(thread, out, stream)
@@ -579,11 +593,9 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
     keys = [run_key(spec) for spec in plan(LONG)]
 
     wait_for(lambda: started(scratch, "sac") or started(scratch, "sac_t4"), "run training on a Ray worker", driver=driver)
-    held = [pid for pid, _ in zoo_processes(scratch)]
-    assert held, "no zoo process to hold"
-    try:
-        for pid in held:
-            os.kill(pid, signal.SIGSTOP)
+    zoo = [pid for pid, _ in zoo_processes(scratch)]
+    assert zoo, "no zoo process to hold"
+    with held(zoo):
         # the tasks go on reporting while their zoo processes are held: a report reaches the driver through the actor
         # (on a loaded machine the actor can come up after the runs have started)
         wait_for(lambda: any(key in backend.steps for key in keys), "report through the progress actor", driver=driver)
@@ -595,13 +607,7 @@ def test_progress_actor_lost_mid_grid_changes_only_the_progress_lines(tmp_path, 
             lambda: progress_actors() - {first, second}, "progress actor recreated by the driver", driver=driver
         )
         assert len(recreated) == 1
-        assert all(alive(pid) for pid in held), "a held run ended while the progress actor was lost"
-    finally:
-        for pid in held:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
+        assert all(alive(pid) for pid in zoo), "a held run ended while the progress actor was lost"
     result = finish(thread, out, stream)
     local.join(timeout=300)
     output = stream.getvalue()
@@ -955,3 +961,27 @@ def test_tune_on_ray(tmp_path):
     )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "workers 2/2 done, trials: 2 complete" in result.stdout and "--trial-id" in result.stdout
+
+
+def state_of(pid: int) -> str:
+    return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+
+
+def test_held_processes_are_continued_however_the_block_ends():
+    """The helper the Ray tests pause zoo processes with: stopped inside, running again after, even when the block
+    fails or one of them has ended meanwhile."""
+    sleepers = [subprocess.Popen(["sleep", "60"]) for _ in range(2)]
+    try:
+        with pytest.raises(RuntimeError, match="inside"), held(p.pid for p in sleepers) as stopped:
+            assert stopped == [p.pid for p in sleepers]
+            assert wait_for(lambda: all(state_of(p.pid) == "T" for p in sleepers), "both to stop", timeout=10)
+            sleepers[1].kill()
+            sleepers[1].wait()  # gone before the block ends: continuing it must not fail
+            raise RuntimeError("inside")
+        assert wait_for(lambda: state_of(sleepers[0].pid) != "T", "the held one to run again", timeout=10)
+        with pytest.raises(ProcessLookupError), held([sleepers[1].pid]):
+            pass  # one already gone cannot be held
+    finally:
+        for p in sleepers:
+            p.kill()
+            p.wait()
