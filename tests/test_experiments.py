@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from sb3_t4.experiments import analysis, presets, references
+from sb3_t4.experiments.__main__ import main as experiments_main
 from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan, single_thread_env
 
 HOPPER = references.REFERENCES["Hopper"]
@@ -419,6 +420,40 @@ def test_analysis_accepts_a_subset(tmp_path):
     assert result["aggregates"]["final"]["a"]["Mean"][0] == pytest.approx((0.4 + 0.9) / 2)  # seed 1 only
     empty = analysis.analyze(tmp_path / "nothing", tmp_path / "empty", command="none")
     assert empty["runs"] == 0 and "No finished runs" in (tmp_path / "empty" / "report.md").read_text()
+
+
+def test_several_log_dirs_are_analysed_as_their_union(tmp_path, capsys):
+    """Parts of one preset run by two installs, each in its own log dir: one report, as if they were in one folder. A
+    run found in both would count as two seeds, so it is an error (a one-line error from the command line)."""
+    union, first, second = tmp_path / "union", tmp_path / "first", tmp_path / "second"
+    for seed in range(3):
+        for variant, final, part in (("a", 0.2 + 0.1 * seed, first), ("b", 0.4, second)):
+            returns = returns_of(final * RAMP, HOPPER)
+            fake_run(union, variant, "sac", "Hopper-v5", seed, returns)
+            fake_run(part, variant, "sac", "Hopper-v5", seed, returns)
+    whole = analysis.analyze(union, tmp_path / "whole", reps=100, command="union")
+    split = analysis.analyze([first, second], tmp_path / "split", reps=100, command="split")
+    assert split["runs"] == whole["runs"] == 6
+    assert split["aggregates"] == whole["aggregates"] and split["poi"] == whole["poi"]
+    assert split["aggregates"]["final"]["a"]["Mean"][0] == pytest.approx(0.3)  # seeds 0-2 from the first folder
+    assert split["aggregates"]["final"]["b"]["Mean"][0] == pytest.approx(0.4)  # and from the second
+    report = (tmp_path / "split" / "report.md").read_text()
+    assert f"Finished runs found under `{first}` and `{second}`: **6**" in report
+    assert len(analysis.load_runs([first, first / "synthetic"])) == 3  # a folder reached twice is read once
+
+    cli_out = tmp_path / "cli"
+    argv = ["analyze", "--log-dir", str(first), str(second), "--out", str(cli_out), "--reps", "100"]
+    assert experiments_main(argv) == 0
+    assert f"Finished runs found under `{first}` and `{second}`: **6**" in (cli_out / "report.md").read_text()
+
+    fake_run(second, "a", "sac", "Hopper-v5", 1, returns_of(0.3 * RAMP, HOPPER))  # seed 1 of "a" in both
+    with pytest.raises(analysis.DuplicateRunError, match="run synthetic/a/Hopper-v5/1 is in two folders"):
+        analysis.load_runs([first, second])
+    capsys.readouterr()
+    assert experiments_main([*argv[:-4], "--out", str(tmp_path / "refused"), "--reps", "100"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: run synthetic/a/Hopper-v5/1 is in two folders") and error.count("\n") == 1
+    assert not (tmp_path / "refused" / "report.md").exists()
 
 
 # ---------------------------------------------------------------------------------- presets

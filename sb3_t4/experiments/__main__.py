@@ -55,7 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     add_backend_arguments(run)
 
     analyze = commands.add_parser("analyze", help="report, CSVs and PNGs from the run folders (any subset)")
-    analyze.add_argument("--log-dir", default="logs/benchmark", help="a folder holding run folders (searched recursively)")
+    analyze.add_argument(
+        "--log-dir",
+        nargs="+",
+        default=["logs/benchmark"],
+        help="folders holding run folders (searched recursively), e.g. the log dirs of two installs of one preset",
+    )
     analyze.add_argument("--out", default="reports/benchmark", help="where report.md, the CSVs and PNGs go")
     analyze.add_argument(
         "--preset", nargs="+", help="only runs of these presets (default: every preset found), e.g. hopper hopper-ablation"
@@ -127,18 +132,23 @@ def main(argv: list[str] | None = None) -> int:
         return tune.main(args)
     if args.command == "discrepancy":
         return run_discrepancy(args, argv)
+    from sb3_t4.experiments.analysis import DuplicateRunError
     from sb3_t4.experiments.analysis import analyze as run_analysis
 
-    run_analysis(
-        Path(args.log_dir),
-        Path(args.out),
-        preset=args.preset,
-        reps=args.reps,
-        random_episodes=args.random_episodes,
-        command=command_line,
-        title=args.title,
-        notes=args.notes.read_text() if args.notes else None,
-    )
+    try:
+        run_analysis(
+            [Path(folder) for folder in args.log_dir],
+            Path(args.out),
+            preset=args.preset,
+            reps=args.reps,
+            random_episodes=args.random_episodes,
+            command=command_line,
+            title=args.title,
+            notes=args.notes.read_text() if args.notes else None,
+        )
+    except DuplicateRunError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

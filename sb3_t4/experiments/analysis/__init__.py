@@ -22,7 +22,7 @@ Modules: :mod:`.loading` (runs), :mod:`.scores` (per-run scores and aggregates),
 CSV files start with ``#`` lines (the stamp): read them with ``pandas.read_csv(path, comment="#")``.
 """
 
-from sb3_t4.experiments.analysis.loading import TRACE_TAGS, Run, load_runs, ordered_variants, wall_clock
+from sb3_t4.experiments.analysis.loading import TRACE_TAGS, DuplicateRunError, Run, load_runs, ordered_variants, wall_clock
 from sb3_t4.experiments.analysis.report import Context, analyze
 from sb3_t4.experiments.analysis.scores import (
     SCORES,
@@ -43,6 +43,7 @@ __all__ = [
     "STATISTICS",
     "TRACE_TAGS",
     "Context",
+    "DuplicateRunError",
     "Run",
     "aggregate_scores",
     "analyze",

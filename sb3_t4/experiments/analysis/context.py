@@ -70,7 +70,7 @@ def _round(value: Any) -> Any:
 class Context:
     """What the sections share: the runs and their order, the writer, and the numbers earlier sections computed."""
 
-    log_dir: Path
+    log_dirs: list[Path]
     runs: list[Run]
     writer: Writer
     reps: int

@@ -13,7 +13,16 @@ import numpy as np
 from sb3_t4.experiments.runner import DONE
 from sb3_t4.operators import OPERATORS
 
-__all__ = ["TRACE_TAGS", "Run", "independent_twin", "is_t4", "load_runs", "ordered_variants", "wall_clock"]
+__all__ = [
+    "TRACE_TAGS",
+    "DuplicateRunError",
+    "Run",
+    "independent_twin",
+    "is_t4",
+    "load_runs",
+    "ordered_variants",
+    "wall_clock",
+]
 
 TRACE_TAGS = ("train/trace_length", "train/trace_coef", "train/disagreement")
 #: Report order of the critic targets that are not registered operators (before every operator but one-step).
@@ -141,15 +150,40 @@ def wall_clock(monitor_csv: Path, timesteps: np.ndarray) -> np.ndarray | None:
     return times
 
 
-def load_runs(log_dir: str | Path, preset: str | None = None, read_scalars: bool = True) -> list[Run]:
-    """Every finished run under ``log_dir`` (searched recursively for ``done.json``), optionally of one preset."""
+class DuplicateRunError(ValueError):
+    """One run (preset, variant, env, seed) found in two folders of an analysis."""
+
+
+def log_dirs_of(log_dir: str | Path | Sequence[str | Path]) -> list[Path]:
+    """One folder, or several, as a list of paths."""
+    return [Path(log_dir)] if isinstance(log_dir, str | Path) else [Path(folder) for folder in log_dir]
+
+
+def load_runs(log_dir: str | Path | Sequence[str | Path], preset: str | None = None, read_scalars: bool = True) -> list[Run]:
+    """
+    Every finished run under ``log_dir`` (searched recursively for ``done.json``), optionally of one preset.
+
+    ``log_dir`` may be several folders, e.g. the log dirs of two installs that ran parts of one preset; a run (its
+    preset, variant, env and seed) found in two of them is an error, since it would count as two seeds.
+    """
     runs = []
-    for done in sorted(Path(log_dir).rglob(DONE)):
+    seen: dict[tuple[Any, ...], Path] = {}
+    dones = [done for folder in log_dirs_of(log_dir) for done in sorted(folder.rglob(DONE))]
+    for done in dones:
         with open(done) as file:
             record = json.load(file)
         if preset is not None and record.get("preset") != preset:
             continue
         folder = done.parent
+        key = (record.get("preset"), record.get("variant"), record.get("env"), record.get("seed"))
+        if key in seen:
+            if seen[key].resolve() == folder.resolve():
+                continue  # the same folder reached twice (nested or repeated log dirs)
+            raise DuplicateRunError(
+                f"run {'/'.join(map(str, key))} is in two folders, {seen[key]} and {folder}: "
+                "keep one, or analyse the log dirs apart"
+            )
+        seen[key] = folder
         candidates = list(folder.glob(f"zoo/*/{record['env']}_*/evaluations.npz"))
         if not candidates:
             continue

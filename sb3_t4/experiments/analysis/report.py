@@ -21,7 +21,15 @@ import numpy as np
 
 from sb3_t4.experiments.analysis import figures
 from sb3_t4.experiments.analysis.context import Context, Writer
-from sb3_t4.experiments.analysis.loading import TRACE_TAGS, Run, independent_twin, is_t4, load_runs, ordered_variants
+from sb3_t4.experiments.analysis.loading import (
+    TRACE_TAGS,
+    Run,
+    independent_twin,
+    is_t4,
+    load_runs,
+    log_dirs_of,
+    ordered_variants,
+)
 from sb3_t4.experiments.analysis.scores import (
     SCORES,
     STATISTICS,
@@ -59,7 +67,8 @@ def runs_section(ctx: Context) -> None:
     presets = sorted({run.record["preset"] for run in runs})
     ctx.report += ["", "## Runs", ""]
     ctx.report += [
-        f"Finished runs found under `{ctx.log_dir}`: **{len(runs)}** (presets: {', '.join(presets)}). "
+        f"Finished runs found under {' and '.join(f'`{folder}`' for folder in ctx.log_dirs)}: **{len(runs)}** "
+        f"(presets: {', '.join(presets)}). "
         "Each is one `python -m rl_zoo3.train` process (single-threaded torch) with the zoo's YAML of its algorithm "
         "(for the zoo's one-step `sac`/`td3`: sb3_t4's `sac_t4`/`td3_t4` entry without the trace keys), the budget of "
         "the preset and the variant's `-params`. Scores are the mean return of the deterministic policy over the "
@@ -730,7 +739,7 @@ def cap_ablation_text(ctx: Context) -> None:
 
 
 def analyze(
-    log_dir: str | Path,
+    log_dir: str | Path | Sequence[str | Path],
     out: str | Path,
     preset: str | Sequence[str] | None = None,
     reps: int = 2000,
@@ -741,7 +750,8 @@ def analyze(
     notes: str | None = None,
 ) -> dict[str, Any]:
     """
-    Read every finished run under ``log_dir`` and write ``report.md``, CSVs and PNGs into ``out``.
+    Read every finished run under ``log_dir`` (a folder, or several) and write ``report.md``, CSVs and PNGs into
+    ``out``.
 
     :param preset: only runs of this preset (or of these presets; e.g. a cap ablation with its main runs)
     :param random_scores: random returns of tasks outside Table 4 (default: measured, ``random_episodes`` episodes)
@@ -749,16 +759,18 @@ def analyze(
     :return: the numbers of the report (``{"aggregates", "poi", "scores", "references", "ablation", ...}``)
     """
     out = Path(out)
-    writer = Writer(out, command or f"sb3_t4.experiments.analysis.analyze({str(log_dir)!r}, {str(out)!r})")
+    log_dirs = log_dirs_of(log_dir)
+    shown = str(log_dirs[0]) if len(log_dirs) == 1 else [str(folder) for folder in log_dirs]
+    writer = Writer(out, command or f"sb3_t4.experiments.analysis.analyze({shown!r}, {str(out)!r})")
     chosen = [preset] if isinstance(preset, str) else preset
-    runs = [run for run in load_runs(log_dir) if chosen is None or run.record.get("preset") in chosen]
-    ctx = Context(Path(log_dir), runs, writer, reps, report=[f"# {title or 'Benchmark report'}", ""])
+    runs = [run for run in load_runs(log_dirs) if chosen is None or run.record.get("preset") in chosen]
+    ctx = Context(log_dirs, runs, writer, reps, report=[f"# {title or 'Benchmark report'}", ""])
     ctx.report += [f"- {line}" for line in writer.stamp_lines]
     if notes:
         ctx.report += ["", notes.strip()]
     ctx.result["runs"] = len(runs)
     if not runs:
-        ctx.report += ["", f"No finished runs under `{log_dir}`."]
+        ctx.report += ["", f"No finished runs under {' or '.join(f'`{folder}`' for folder in log_dirs)}."]
         (out / "report.md").write_text("\n".join(ctx.report) + "\n")
         return ctx.result
     ctx.all_variants = ordered_variants(runs)
