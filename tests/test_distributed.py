@@ -258,7 +258,7 @@ def interrupt_then_resume(args: list[str], folder: Path, tmp_path: Path, note: s
     first.send_signal(signal.SIGINT)
     output, _ = first.communicate(timeout=120)
     assert first.returncode == 130, output
-    assert f"interrupted: {note} (their runs restart cleanly next time)" in output
+    assert f"interrupted: {note} (next time, their runs go on from their last checkpoint or restart cleanly)" in output
     wait_for(lambda: not alive(zoo), "the interrupted zoo process to end", timeout=30)
     assert not (folder / DONE).exists()
     assert not list(folder.parent.parent.parent.rglob(DONE))

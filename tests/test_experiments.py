@@ -10,8 +10,10 @@ Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -456,6 +458,57 @@ def test_several_log_dirs_are_analysed_as_their_union(tmp_path, capsys):
     assert not (tmp_path / "refused" / "report.md").exists()
 
 
+def test_a_run_made_of_segments_is_read_as_one(tmp_path):
+    """
+    A run that went on from checkpoints (``segments`` in done.json): each listed segment gives its evaluations and
+    scalars after its start and up to the next one's, and its wall-clock times after the run's compute time before it;
+    a segment that stopped after the last checkpoint (``Hopper-v5_2`` here, not listed) is left out.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+
+    folder = tmp_path / "logs" / "synthetic" / "sac_t4" / "Hopper-v5" / "seed_0"
+    pieces = {  # zoo run folder: (evaluation steps, returns, episode seconds)
+        "Hopper-v5_1": ([1000, 2000, 3000], [1.0, 2.0, 3.0], 100.0),  # its evaluation at 3000 came after the checkpoint
+        "Hopper-v5_2": ([3000, 4000], [-9.0, -9.0], 100.0),  # stopped before the next checkpoint
+        "Hopper-v5_3": ([3000, 4000, 5000, 6000], [3.5, 4.0, 5.0, 6.0], 200.0),
+    }
+    for name, (steps, returns, seconds) in pieces.items():
+        zoo = folder / "zoo" / "sac_t4" / name
+        (zoo / "Hopper-v5").mkdir(parents=True)
+        results = np.repeat(np.asarray(returns)[:, None], 2, axis=1)
+        np.savez(zoo / "evaluations.npz", timesteps=np.array(steps), results=results, ep_lengths=np.ones_like(results))
+        config = {"operator": "t4", "cap_length": 5 if name.endswith("_1") else 99}
+        (zoo / "Hopper-v5" / "config.yml").write_text(yaml.safe_dump(config))
+        lines = ["#" + json.dumps({"t_start": 0.0}), "r,l,t"] + [f"1.0,500,{seconds * (i + 1)}" for i in range(12)]
+        (zoo / "0.monitor.csv").write_text("\n".join(lines) + "\n")
+        writer = SummaryWriter(str(folder / "tb" / "Hopper-v5" / f"SACMultiStep_{name[-1]}"))
+        for step in steps:
+            writer.add_scalar("train/trace_length", float(name[-1]), step)
+        writer.close()
+    segments = [
+        {"zoo": "Hopper-v5_1", "tensorboard": "tb/Hopper-v5/SACMultiStep_1", "start": 0, "wall_time_s": 0.0},
+        {"zoo": "Hopper-v5_3", "tensorboard": "tb/Hopper-v5/SACMultiStep_3", "start": 2000, "wall_time_s": 450.0},
+    ]
+    record = {"preset": "synthetic", "variant": "sac_t4", "label": "sac_t4", "algo": "sac_t4", "env": "Hopper-v5", "seed": 0}
+    record.update(steps=6000, eval_freq=1000, eval_episodes=2, params={})
+    (folder / DONE).write_text(json.dumps({**record, "segments": segments}))
+
+    (run,) = analysis.load_runs(tmp_path / "logs")
+    assert run.timesteps.tolist() == [1000, 2000, 3000, 4000, 5000, 6000]
+    assert run.returns.tolist() == [1.0, 2.0, 3.5, 4.0, 5.0, 6.0]
+    # Segment 1: 500-step episodes of 100 s; segment 3 from 450 s, 500-step episodes of 200 s
+    assert run.wall_times.tolist() == pytest.approx([200.0, 400.0, 850.0, 1250.0, 1650.0, 2050.0])
+    steps, values = run.scalars["train/trace_length"]
+    assert steps.tolist() == [1000, 2000, 3000, 4000, 5000, 6000] and values.tolist() == [1, 1, 3, 3, 3, 3]
+    assert run.cap_length == 5  # the config of the first segment
+    (folder / DONE).write_text(json.dumps({**record, "segments": segments, "wall_time_s": 2100.0}))
+    analysis.analyze(tmp_path / "logs", tmp_path / "report", reps=50, command="segments")
+    assert (
+        "went on from checkpoints, with their number of segments: sac_t4 seed 0 (2)"
+        in (tmp_path / "report" / "report.md").read_text()
+    )
+
+
 # ---------------------------------------------------------------------------------- presets
 
 
@@ -491,6 +544,7 @@ def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
     assert walker.t4 == ("sac_t4", "sac_t4_coupling", f"sac_t4_k20_c{presets.CHUNK_LENGTH}", "tqc_t4")
     assert set(walker.t4) | set(walker.baselines) == {v.name for v in walker.variants}
     assert dict(budget.params) == dict(presets.HOPPER_BUDGET.params)  # fused Adam for every variant, as on Hopper
+    assert budget.checkpoint_freq == 10_000 and budget.checkpoint_freq % budget.eval_freq == 0
     commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(walker) if spec.seed == 0}
     assert commands["sac_t4_coupling"][commands["sac_t4_coupling"].index("--algo") + 1] == "sac_t4"
     assert "operator_kwargs:dict(disagreement='coupling')" in commands["sac_t4_coupling"] and "n_steps:5" in commands["sac_n5"]
@@ -601,6 +655,86 @@ def test_runner_end_to_end_with_resume(tmp_path):
     t4 = next(run for run in runs if run.variant == "sac_t4")
     assert t4.operator == "t4" and t4.cap_length == 5 and "train/trace_length" in t4.scalars
     assert next(run for run in runs if run.variant == "sac").operator == "one_step"
+
+
+def test_a_stopped_run_goes_on_from_its_last_checkpoint(tmp_path):
+    """
+    ``--checkpoint-freq 200``: a grid stopped (SIGTERM) after a run's checkpoint at step 200 or later goes on from that
+    checkpoint with the same command; the run's evaluations are those of one run, its folder keeps no checkpoint once
+    done, and a checkpoint of another spec is not resumed (its run restarts from scratch).
+    """
+    tiny = [
+        "run",
+        "--preset",
+        "quick",
+        "--variants",
+        "sac_t4",
+        "--envs",
+        "Pendulum-v1",
+        "--seeds",
+        "0",
+        "--steps",
+        "600",
+        "--eval-freq",
+        "100",
+        "--eval-episodes",
+        "1",
+        "--log-dir",
+        "logs",
+        "--checkpoint-freq",
+        "200",
+        "--progress-interval",
+        "1",
+        "--params",
+        "policy_kwargs:dict(net_arch=[16])",
+        "learning_starts:100",
+    ]
+    from sb3_t4.experiments.checkpoints import read_checkpoint
+
+    folder = tmp_path / "logs" / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
+    command = [sys.executable, "-m", "sb3_t4.experiments", *tiny]
+    first = subprocess.Popen(command, cwd=tmp_path, env=single_thread_env(), stdout=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and first.poll() is None:
+        state = read_checkpoint(folder)
+        if state is not None and state["steps"] >= 200:
+            break
+        time.sleep(0.2)
+    assert first.poll() is None, "the run ended before it was stopped"
+    first.send_signal(signal.SIGTERM)
+    first.communicate(timeout=60)
+    stopped_at = read_checkpoint(folder)["steps"]
+    assert not (folder / DONE).exists() and stopped_at in (200, 400)
+
+    second = benchmark(*tiny, cwd=tmp_path)
+    assert "runs 1/1 done" in second.stdout
+    record = json.loads((folder / DONE).read_text())
+    assert [(s["zoo"], s["start"]) for s in record["segments"]] == [("Pendulum-v1_1", 0), ("Pendulum-v1_2", stopped_at)]
+    assert record["wall_time_s"] > record["segments"][1]["wall_time_s"] > 0
+    assert f"# resumed from the checkpoint at step {stopped_at}" in (folder / "train.log").read_text()
+    assert not (folder / "checkpoint").exists()
+    (run,) = analysis.load_runs(tmp_path / "logs")
+    assert run.timesteps.tolist() == [100, 200, 300, 400, 500, 600]
+    steps, _ = run.scalars["train/trace_length"]
+    assert (np.diff(steps) > 0).all() and steps[-1] == 600
+    assert np.all(np.diff(run.wall_times) > 0)
+
+    # A checkpoint of another spec (here: a run of 500 steps) is not resumed: its folder restarts from scratch
+    from sb3_t4.experiments.runner import prepare_folder
+
+    (spec,) = plan(presets.get_preset("quick").select(variants=["sac_t4"], envs=["Pendulum-v1"], seeds=[0], steps=500))
+    other = spec.folder(tmp_path / "other")
+    (other / "checkpoint" / "step_200").mkdir(parents=True)
+    (other / "checkpoint" / "step_200" / "model.zip").write_text("a model")
+    (other / "checkpoint" / "latest.json").write_text(json.dumps({"steps": 200, "model": "step_200/model.zip"}))
+    (other / "spec.json").write_text(json.dumps(dict(spec.record(), steps=600)))
+    assert read_checkpoint(other) is not None
+    assert prepare_folder(spec, other) is None
+    assert not (other / "checkpoint").exists() and json.loads((other / "spec.json").read_text()) == spec.record()
+    (other / "checkpoint" / "step_200").mkdir(parents=True)
+    (other / "checkpoint" / "step_200" / "model.zip").write_text("a model")
+    (other / "checkpoint" / "latest.json").write_text(json.dumps({"steps": 200, "model": "step_200/model.zip"}))
+    assert prepare_folder(spec, other) == {"steps": 200, "model": "step_200/model.zip"}  # the same spec: resumed
 
 
 def test_spec_mismatch_is_refused(tmp_path):

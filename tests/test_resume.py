@@ -185,6 +185,47 @@ def test_resuming_at_an_episode_boundary_with_a_fresh_env_equals_one_run(algo, d
     assert_same_run(resumed, reference)
 
 
+@pytest.mark.parametrize("algo", [SACMultiStep, DQNMultiStep])
+def test_the_runners_checkpoints_resume_a_run_where_it_stopped(algo, drift, tmp_path, monkeypatch):
+    """
+    The runner's checkpoint callback (what ``experiments run`` passes the zoo): a run checkpointed every 100 steps and
+    stopped after its checkpoint at 100 goes on, from that checkpoint, in a new ``learn`` that restarts SB3's step
+    counter (as the zoo's ``-i`` does), to the weights, counters and buffer of one 200-step run: the callback puts the
+    counter back, so the budget, the warm-up (``learning_starts`` 50 < 100) and the schedules continue.
+    """
+    from sb3_t4.experiments.checkpoints import RunCheckpoints, read_checkpoint, read_segments
+
+    env_id = "DriftDiscrete-v0" if algo is DQNMultiStep else "Drift-v0"
+    reference = build(algo, make_vec_env(env_id, seed=0))
+    reference.learn(200)
+    monkeypatch.chdir(tmp_path)
+    stopped = build(algo, make_vec_env(env_id, seed=0))
+    stopped.learn(170, callback=RunCheckpoints(every=100, segment=f"{env_id}_1", started=0.0))
+    state = read_checkpoint(tmp_path)
+    assert state is not None and state["steps"] == 100 and [s["start"] for s in state["segments"]] == [0]
+    assert sorted(p.name for p in (tmp_path / "checkpoint").iterdir()) == ["latest.json", "step_100"]
+
+    resumed = algo.load(tmp_path / "checkpoint" / state["model"], env=make_vec_env(env_id, seed=0))
+    resumed.load_replay_buffer(tmp_path / "checkpoint" / "step_100" / "replay_buffer.pkl")
+    resumed.learn(200, callback=RunCheckpoints(every=100, segment=f"{env_id}_2", started=0.0, resume=True))
+    assert_same_run(resumed, reference)
+    segments = read_segments(tmp_path)
+    assert [(s["zoo"], s["start"]) for s in segments] == [(f"{env_id}_1", 0), (f"{env_id}_2", 100)]
+    assert read_checkpoint(tmp_path)["steps"] == 100  # no checkpoint at the end of the budget
+
+
+def test_a_checkpoint_needs_its_state(tmp_path, monkeypatch):
+    """Resuming without a checkpoint is an error, and ``every`` cannot be negative."""
+    from sb3_t4.experiments.checkpoints import RunCheckpoints
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="every"):
+        RunCheckpoints(every=-1, segment="x_1", started=0.0)
+    model = build(SACMultiStep, make_vec_env("Pendulum-v1", seed=0))
+    with pytest.raises(RuntimeError, match="no checkpoint"):
+        model.learn(10, callback=RunCheckpoints(every=0, segment="x_2", started=0.0, resume=True))
+
+
 def test_what_exactness_depends_on(tmp_path):
     """Each piece of saved state matters: without it, the resumed run leaves the uninterrupted one."""
     reference = build(TD3MultiStep, make_vec_env("Pendulum-v1", seed=0))

@@ -50,6 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--eval-freq", type=int, help="override the evaluation frequency of every env")
     run.add_argument("--eval-episodes", type=int, help="override the evaluation episodes of every env")
     run.add_argument("--params", nargs="+", type=_param, default=[], help="extra -params KEY:VALUE for every run")
+    run.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        help="save a checkpoint of each run every that many env steps, from which a stopped run goes on "
+        "(0: none; default: the preset's)",
+    )
     run.add_argument("--progress-interval", type=float, default=15.0, help="seconds between progress lines")
     run.add_argument("--dry-run", action="store_true", help="print the zoo commands, run nothing")
     add_backend_arguments(run)
@@ -102,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "run":
         from sb3_t4.experiments.grid import run_preset
 
+        if args.checkpoint_freq is not None and args.checkpoint_freq < 0:
+            parser.error(f"--checkpoint-freq must be >= 0, got {args.checkpoint_freq}")
         preset = get_preset(args.preset).select(
             variants=args.variants,
             envs=args.envs,
@@ -110,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             eval_freq=args.eval_freq,
             eval_episodes=args.eval_episodes,
             params=args.params,
+            checkpoint_freq=args.checkpoint_freq,
         )
         signal.signal(signal.SIGTERM, _sigterm)
         try:

@@ -103,7 +103,7 @@ def run_preset(
                 break
             time.sleep(backend.poll_interval)
     except KeyboardInterrupt:
-        say(f"interrupted: {backend.stop_note} (their runs restart cleanly next time)")
+        say(f"interrupted: {backend.stop_note} (next time, their runs go on from their last checkpoint or restart cleanly)")
         backend.cancel()
         raise
     finally:

@@ -63,6 +63,9 @@ class EnvBudget:
     :param eval_freq: evaluate every that many steps (RL Zoo ``--eval-freq``)
     :param eval_episodes: episodes per evaluation (RL Zoo ``--eval-episodes``)
     :param params: ``-params`` overrides applied to every variant on this env (before the variant's own)
+    :param checkpoint_freq: save a checkpoint of a run (its model and replay buffer) every that many env steps, from
+        which a stopped run goes on (:mod:`sb3_t4.experiments.checkpoints`); 0: none, a stopped run restarts from
+        step 0. Not part of the run's spec: a run is the same run whether it was checkpointed or not
     """
 
     env: str
@@ -70,6 +73,11 @@ class EnvBudget:
     eval_freq: int
     eval_episodes: int = 5
     params: tuple[tuple[str, str], ...] = ()
+    checkpoint_freq: int = 0
+
+    def __post_init__(self) -> None:
+        if self.checkpoint_freq < 0:
+            raise ValueError(f"checkpoint_freq must be >= 0, got {self.checkpoint_freq}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +108,10 @@ class Preset:
         eval_freq: int | None = None,
         eval_episodes: int | None = None,
         params: Sequence[tuple[str, str]] = (),
+        checkpoint_freq: int | None = None,
     ) -> Preset:
-        """A copy restricted to some variants/envs, with other seeds, or with a budget or ``-params`` override."""
+        """A copy restricted to some variants/envs, with other seeds, or with a budget, ``-params`` or checkpoint
+        override."""
         chosen = self.variants if variants is None else tuple(self.variant(name) for name in variants)
         env_list = self.envs
         if envs is not None:
@@ -121,6 +131,8 @@ class Preset:
                 changes["eval_episodes"] = eval_episodes
             if params:
                 changes["params"] = tuple(budget.params) + tuple(params)
+            if checkpoint_freq is not None:
+                changes["checkpoint_freq"] = checkpoint_freq
             replaced.append(dataclasses.replace(budget, **changes))
         return dataclasses.replace(
             self,
@@ -341,7 +353,11 @@ WALKER = Preset(
         "every variant with torch's fused Adam."
     ),
     variants=(*(v for v in _operators("sac") if v.name in WALKER_VARIANTS), *WALKER_LATER),
-    envs=(dataclasses.replace(HOPPER_BUDGET, env="Walker2d-v5", steps=100_000, eval_freq=5_000, eval_episodes=10),),
+    envs=(
+        dataclasses.replace(
+            HOPPER_BUDGET, env="Walker2d-v5", steps=100_000, eval_freq=5_000, eval_episodes=10, checkpoint_freq=10_000
+        ),
+    ),
     seeds=(0, 1, 2, 3, 4),
     t4=("sac_t4", "sac_t4_coupling", f"sac_t4_k20_c{CHUNK_LENGTH}", "tqc_t4"),
     baselines=("sac", "sac_n5", "sac_pql", "tqc"),

@@ -9,9 +9,13 @@ Layout under ``log_dir`` (one folder per run, keyed by preset, variant, env and 
         zoo/<algo>/<env>_1/          RL Zoo's own run folder: evaluations.npz, 0.monitor.csv, <env>/config.yml, ...
         tb/<env>/<Class>_1/          TensorBoard (train/trace_length, train/trace_coef, train/disagreement, ...)
         done.json                    written last, after the zoo exited with status 0: the run is finished
+        spec.json                    the spec the folder was started for
+        checkpoint/, segments.json   (with ``checkpoint_freq``) see :mod:`sb3_t4.experiments.checkpoints`
 
 Resuming: a run folder with ``done.json`` is skipped (if its recorded spec matches); one without it (an interrupted
-or failed run) is deleted and the run restarts from scratch. Workers are plain subprocesses (``--n-jobs``), each with
+or failed run) goes on from its last checkpoint when it has one of the same spec (budgets with ``checkpoint_freq``,
+:mod:`sb3_t4.experiments.checkpoints`; the zoo run folders of its later segments are ``<env>_2``, ...), and is
+otherwise deleted and restarted from scratch. Workers are plain subprocesses (``--n-jobs``), each with
 ``OMP_NUM_THREADS=1`` (and ``MKL_NUM_THREADS=1``): small MLPs run fastest on one thread, and several threads per
 process on a shared CPU slow training down by an order of magnitude.
 
@@ -39,6 +43,8 @@ from typing import Any, TextIO
 
 import yaml
 
+from sb3_t4.experiments.checkpoints import CHECKPOINT, read_checkpoint, read_segments, write_json
+from sb3_t4.experiments.checkpoints import SEGMENTS as SEGMENTS_FILE
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
 from sb3_t4.operators import TRACE_ARGUMENTS
 from sb3_t4.reporting import hardware, versions
@@ -47,6 +53,7 @@ __all__ = [
     "Job",
     "RunResult",
     "RunSpec",
+    "Segment",
     "baseline_config",
     "done_record",
     "execute_run",
@@ -61,6 +68,7 @@ __all__ = [
 #: The trace arguments' keys in a YAML entry (``disagreement``: sb3_t4 0.1.0's key for T4's proxy).
 TRACE_KEYS = (*(name for name, _, _ in TRACE_ARGUMENTS), "disagreement")
 DONE = "done.json"
+SPEC = "spec.json"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +108,11 @@ class RunSpec:
             "params": dict(self.params()),
         }
 
-    def command(self, folder: Path) -> list[str]:
-        """The ``python -m rl_zoo3.train`` command line of this run (paths relative to ``folder``)."""
+    def command(self, folder: Path, segment: Segment | None = None) -> list[str]:
+        """
+        The ``python -m rl_zoo3.train`` command line of this run (paths relative to ``folder``); with ``segment``, the
+        one of that segment (its checkpoint callback, and ``-i`` on the checkpoint's model when it resumes).
+        """
         command = [sys.executable, "-m", "rl_zoo3.train", "--algo", self.variant.algo, "--env", self.env]
         command += ["-n", str(self.budget.steps), "--seed", str(self.seed), "-f", "zoo", "-tb", "tb"]
         command += ["--eval-freq", str(self.budget.eval_freq), "--eval-episodes", str(self.budget.eval_episodes)]
@@ -109,9 +120,28 @@ class RunSpec:
         if is_zoo_baseline(self.variant.algo):
             command += ["-conf", "hyperparams.yml"]
         params = self.params()
+        if segment is not None and segment.resume is not None:
+            command += ["-i", f"{CHECKPOINT}/{segment.resume['model']}"]
+        if segment is not None and (self.budget.checkpoint_freq > 0 or segment.resume is not None):
+            callback = dict(
+                every=self.budget.checkpoint_freq,
+                segment=segment.name,
+                started=round(segment.started, 3),
+                resume=segment.resume is not None,
+            )
+            params = [*params, ("callback", repr([{"sb3_t4.experiments.checkpoints.RunCheckpoints": callback}]))]
         if params:
             command += ["-params", *(f"{key}:{value}" for key, value in params)]
         return command
+
+
+@dataclasses.dataclass(frozen=True)
+class Segment:
+    """One zoo process of a run: its zoo run folder name, its start time and the checkpoint it resumes (or None)."""
+
+    name: str
+    started: float
+    resume: dict[str, Any] | None = None
 
 
 def is_zoo_baseline(algo: str) -> bool:
@@ -140,18 +170,34 @@ def plan(preset: Preset) -> list[RunSpec]:
 
 
 def zoo_run_folder(folder: Path, spec: RunSpec) -> Path:
-    return folder / "zoo" / spec.variant.algo / f"{spec.env}_1"
+    """The zoo run folder of the run's newest segment (``<env>_1`` for a run in one piece)."""
+    segments = read_segments(folder)
+    name = segments[-1]["zoo"] if segments else f"{spec.env}_1"
+    return folder / "zoo" / spec.variant.algo / name
+
+
+def next_zoo_run(folder: Path, spec: RunSpec) -> str:
+    """The name RL Zoo gives the next zoo run folder of this run (``<env>_<k>``, ``k`` one above the highest there)."""
+    parent = folder / "zoo" / spec.variant.algo
+    ids = [0]
+    for path in parent.glob(f"{spec.env}_*") if parent.is_dir() else ():
+        suffix = path.name[len(spec.env) + 1 :]
+        if suffix.isdigit():
+            ids.append(int(suffix))
+    return f"{spec.env}_{max(ids) + 1}"
 
 
 def monitor_steps(folder: Path, spec: RunSpec) -> int:
-    """Environment steps of finished episodes so far (the training Monitor's ``l`` column)."""
+    """Environment steps so far: the newest segment's start plus its finished episodes (the Monitor's ``l`` column)."""
+    segments = read_segments(folder)
+    start = int(segments[-1]["start"]) if segments else 0
     path = zoo_run_folder(folder, spec) / "0.monitor.csv"
     try:
         with open(path) as file:
             lines = file.read().splitlines()[2:]
-        return sum(int(float(line.split(",")[1])) for line in lines if line.count(",") >= 2)
+        return start + sum(int(float(line.split(",")[1])) for line in lines if line.count(",") >= 2)
     except (OSError, ValueError, IndexError):
-        return 0
+        return start
 
 
 def is_done(folder: Path, spec: RunSpec) -> bool:
@@ -169,15 +215,38 @@ def is_done(folder: Path, spec: RunSpec) -> bool:
     return True
 
 
-def prepare_folder(spec: RunSpec, folder: Path) -> None:
-    """An empty run folder for ``spec`` (a leftover of an interrupted or failed run is deleted), with ``hyperparams.yml``
-    for the zoo's own one-step algorithms."""
+def resumable(spec: RunSpec, folder: Path) -> dict[str, Any] | None:
+    """The checkpoint that the unfinished run in ``folder`` goes on from: its newest, if the folder was started for
+    ``spec``; None otherwise."""
+    state = read_checkpoint(folder)
+    if state is None:
+        return None
+    try:
+        with open(folder / SPEC) as file:
+            started_for = json.load(file)
+    except (OSError, ValueError):
+        return None
+    return state if started_for == spec.record() else None
+
+
+def prepare_folder(spec: RunSpec, folder: Path) -> dict[str, Any] | None:
+    """
+    The run folder for the next segment of ``spec``: kept as it is when it holds a checkpoint of ``spec`` to go on from
+    (returned), otherwise emptied (a leftover of an interrupted or failed run is deleted) with ``spec.json`` and, for
+    the zoo's own one-step algorithms, ``hyperparams.yml`` (None returned).
+    """
+    state = resumable(spec, folder) if folder.exists() else None
+    if state is not None:
+        (folder / SEGMENTS_FILE).unlink(missing_ok=True)  # the new segment writes the list again, from the checkpoint's
+        return state
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
+    write_json(folder / SPEC, spec.record())
     if is_zoo_baseline(spec.variant.algo):
         with open(folder / "hyperparams.yml", "w") as file:
             yaml.safe_dump(baseline_config(spec.variant.algo, spec.env), file)
+    return None
 
 
 def succeeded(folder: Path, spec: RunSpec, returncode: int | None) -> bool:
@@ -185,9 +254,15 @@ def succeeded(folder: Path, spec: RunSpec, returncode: int | None) -> bool:
     return returncode == 0 and (zoo_run_folder(folder, spec) / "evaluations.npz").is_file()
 
 
-def done_record(spec: RunSpec, command: list[str], wall_time_s: float) -> dict[str, Any]:
-    """The content of ``done.json``: the spec's record, the command, the wall time, and the versions and hardware of the
-    machine that ran it (call it there)."""
+def done_record(
+    spec: RunSpec, command: list[str], wall_time_s: float, segments: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """
+    The content of ``done.json``: the spec's record, the command, the wall time, and the versions and hardware of the
+    machine that ran it (call it there). A run made of several segments also keeps them (``segments``); its wall
+    time is then the compute time of the segments it is made of (each up to the checkpoint the next one resumed),
+    and ``command`` is the last segment's.
+    """
     record = spec.record()
     record.update(
         command=" ".join(command[1:]).replace(sys.executable, "python"),
@@ -196,6 +271,8 @@ def done_record(spec: RunSpec, command: list[str], wall_time_s: float) -> dict[s
         versions=versions(),
         hardware=hardware(),
     )
+    if segments is not None and len(segments) > 1:
+        record["segments"] = segments
     return record
 
 
@@ -242,13 +319,16 @@ def parent_death_kill() -> Callable[[], None] | None:
 class Job:
     def __init__(self, spec: RunSpec, folder: Path, extra_env: dict[str, str], die_with_parent: bool = False):
         self.spec, self.folder = spec, folder
-        prepare_folder(spec, folder)
-        self.command = spec.command(folder)
+        self.resume = prepare_folder(spec, folder)
+        self.start = time.time()
+        self.segment = Segment(next_zoo_run(folder, spec), self.start, self.resume)
+        self.command = spec.command(folder, self.segment)
         env = single_thread_env(**extra_env)
-        self.log: TextIO = open(folder / "train.log", "w")
+        self.log: TextIO = open(folder / "train.log", "a" if self.resume is not None else "w")
+        if self.resume is not None:
+            self.log.write(f"\n# resumed from the checkpoint at step {self.resume['steps']}\n")
         self.log.write("$ " + " ".join(self.command) + "\n")
         self.log.flush()
-        self.start = time.time()
         self.record: dict[str, Any] | None = None
         self.process = subprocess.Popen(
             self.command,
@@ -265,9 +345,12 @@ class Job:
         self.log.close()
         ok = succeeded(self.folder, self.spec, self.process.returncode)
         if ok:
-            self.record = done_record(self.spec, self.command, time.time() - self.start)
+            before = float(self.resume["wall_time_s"]) if self.resume is not None else 0.0
+            segments = read_segments(self.folder)
+            self.record = done_record(self.spec, self.command, before + time.time() - self.start, segments)
             if write:
                 write_done(self.folder, self.record)
+            shutil.rmtree(self.folder / CHECKPOINT, ignore_errors=True)  # models and buffers: no use once finished
         return ok
 
     def stop(self) -> None:

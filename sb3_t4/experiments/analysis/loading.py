@@ -103,8 +103,10 @@ def _read_config(path: Path) -> dict[str, Any]:
     return dict(loaded or {})
 
 
-def _read_scalars(folder: Path, tags: Sequence[str] = TRACE_TAGS) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    files = sorted(folder.glob("tb/**/events.out.tfevents.*"))
+def _read_scalars(
+    folder: Path, tags: Sequence[str] = TRACE_TAGS, pattern: str = "tb/**/events.out.tfevents.*"
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    files = sorted(folder.glob(pattern))
     if not files:
         return {}
     try:
@@ -150,6 +152,77 @@ def wall_clock(monitor_csv: Path, timesteps: np.ndarray) -> np.ndarray | None:
     return times
 
 
+def _read_run(folder: Path, record: dict[str, Any], read_scalars: bool) -> Run | None:
+    """
+    One finished run from its folder; None without evaluations. A run made of several segments (``segments`` in
+    ``done.json``: it went on from checkpoints, :mod:`sb3_t4.experiments.checkpoints`) is read as one: each segment
+    gives its evaluations and scalars after its start, up to the next segment's start, and its wall-clock times
+    after the compute time of the run before it.
+    """
+    segments = record.get("segments")
+    if not segments:
+        candidates = sorted(folder.glob(f"zoo/*/{record['env']}_*/evaluations.npz"))
+        if not candidates:
+            return None
+        zoo_run = candidates[0].parent
+        evaluations = np.load(zoo_run / "evaluations.npz")
+        timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
+        return Run(
+            folder=folder,
+            record=record,
+            timesteps=timesteps,
+            returns=np.asarray(evaluations["results"], dtype=float).mean(axis=1),
+            config=_read_config(zoo_run / record["env"] / "config.yml"),
+            scalars=_read_scalars(folder) if read_scalars else {},
+            wall_times=wall_clock(zoo_run / "0.monitor.csv", timesteps),
+        )
+    parts_t, parts_r, parts_w = [], [], []
+    scalars: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    wall_known = True
+    ends = [int(segment["start"]) for segment in segments[1:]] + [None]
+    for segment, end in zip(segments, ends, strict=True):
+        start = int(segment["start"])
+        zoo_run = folder / "zoo" / record["algo"] / segment["zoo"]
+        try:
+            evaluations = np.load(zoo_run / "evaluations.npz")
+        except OSError:
+            continue  # a segment that stopped before its first evaluation
+        timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
+        keep = (timesteps > start) if end is None else (timesteps > start) & (timesteps <= end)
+        parts_t.append(timesteps[keep])
+        parts_r.append(np.asarray(evaluations["results"], dtype=float).mean(axis=1)[keep])
+        seconds = wall_clock(zoo_run / "0.monitor.csv", timesteps[keep] - start)
+        if seconds is None:
+            wall_known = wall_known and not keep.any()
+        else:
+            parts_w.append(seconds + float(segment.get("wall_time_s", 0.0)))
+        if read_scalars and segment.get("tensorboard"):
+            for tag, (steps, values) in _read_scalars(
+                folder, pattern=f"{segment['tensorboard']}/events.out.tfevents.*"
+            ).items():
+                within = (steps > start) if end is None else (steps > start) & (steps <= end)
+                if tag in scalars:
+                    steps, values = (
+                        np.concatenate([scalars[tag][0], steps[within]]),
+                        np.concatenate([scalars[tag][1], values[within]]),
+                    )
+                else:
+                    steps, values = steps[within], values[within]
+                scalars[tag] = (steps, values)
+    if not parts_t:
+        return None
+    first = folder / "zoo" / record["algo"] / segments[0]["zoo"]
+    return Run(
+        folder=folder,
+        record=record,
+        timesteps=np.concatenate(parts_t),
+        returns=np.concatenate(parts_r),
+        config=_read_config(first / record["env"] / "config.yml"),
+        scalars=scalars,
+        wall_times=np.concatenate(parts_w) if wall_known and parts_w else None,
+    )
+
+
 class DuplicateRunError(ValueError):
     """One run (preset, variant, env, seed) found in two folders of an analysis."""
 
@@ -184,23 +257,9 @@ def load_runs(log_dir: str | Path | Sequence[str | Path], preset: str | None = N
                 "keep one, or analyse the log dirs apart"
             )
         seen[key] = folder
-        candidates = list(folder.glob(f"zoo/*/{record['env']}_*/evaluations.npz"))
-        if not candidates:
-            continue
-        evaluations = np.load(candidates[0])
-        zoo_run = candidates[0].parent
-        timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
-        runs.append(
-            Run(
-                folder=folder,
-                record=record,
-                timesteps=timesteps,
-                returns=np.asarray(evaluations["results"], dtype=float).mean(axis=1),
-                config=_read_config(zoo_run / record["env"] / "config.yml"),
-                scalars=_read_scalars(folder) if read_scalars else {},
-                wall_times=wall_clock(zoo_run / "0.monitor.csv", timesteps),
-            )
-        )
+        run = _read_run(folder, record, read_scalars)
+        if run is not None:
+            runs.append(run)
     return runs
 
 

@@ -564,6 +564,7 @@ def wall_time_section(ctx: Context) -> None:
                     "steps_per_s": None if not wall else run.record["steps"] / wall,
                     "finished": run.record.get("finished", ""),
                     "machine": _machine(run),
+                    "segments": len(run.record.get("segments") or ()) or 1,
                 }
             )
     ctx.writer.csv("wall_times.csv", rows)
@@ -601,6 +602,15 @@ def wall_time_section(ctx: Context) -> None:
                 "",
             ]
             ctx.report += [f"- {names[machine]}: {machine}" for machine in machines] + [""]
+        resumed = [r for r in rows if r["segments"] > 1]
+        if resumed:
+            which = ", ".join(f"{r['variant']} seed {r['seed']} ({r['segments']})" for r in resumed)
+            ctx.report += [
+                f"Runs that went on from checkpoints, with their number of segments: {which}. Their wall time is the "
+                "compute time of their segments up to each resumed checkpoint, one process start per segment "
+                "included; the steps redone after a stop are not counted (`segments` in `wall_times.csv`).",
+                "",
+            ]
         ctx.report.append(markdown_table(headers, lines))
 
 

@@ -1,0 +1,186 @@
+"""
+Checkpoints of a run in progress, so that a stopped run goes on from its last checkpoint instead of step 0.
+
+A run whose budget has ``checkpoint_freq > 0`` saves, every that many env steps, its model (with the random states, for
+sb3_t4's algorithms) and its replay buffer under ``<run folder>/checkpoint/``. When the runner meets a run folder
+without ``done.json`` but with a checkpoint of the same spec, it starts the zoo with ``-i`` on the checkpoint's model
+(the zoo loads the ``replay_buffer.pkl`` beside it) and :class:`RunCheckpoints` puts the step counter back, so that the
+run goes on at the checkpoint's step with its budget, evaluation schedule, warm-up and schedules unchanged.
+
+Each zoo process of a run is one *segment*, with its own zoo run folder (``zoo/<algo>/<env>_<k>``), Monitor file and
+TensorBoard run; ``segments.json`` lists the segments the run is made of so far (the one running last), ``done.json``
+keeps that list, and the analysis joins the segments' evaluations, scalars and wall-clock times
+(:func:`~sb3_t4.experiments.analysis.loading.load_runs`). A segment whose process stopped after the last checkpoint is not in
+the list: its steps since that checkpoint are made again by the next segment.
+
+What a resumed run loses, beside those steps: the episode in progress at the checkpoint (the environment's state is not
+saved; the next segment starts a new episode, and the buffer's newest transition is marked as a time-limit truncation so
+that no multi-step target runs from one episode into the other), and, for the zoo's own algorithms (SB3's, sb3-contrib's),
+the random states, which only sb3_t4's models save. A resumed run is a valid run of its spec, not the same run as an
+uninterrupted one.
+
+Layout::
+
+    <run folder>/checkpoint/latest.json          the newest checkpoint: step, compute time so far, segments, spec
+    <run folder>/checkpoint/step_<S>/model.zip   (and replay_buffer.pkl) the state after S env steps and their updates
+    <run folder>/segments.json                   the segments of the run so far
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+__all__ = [
+    "CHECKPOINT",
+    "SEGMENTS",
+    "RunCheckpoints",
+    "read_checkpoint",
+    "read_segments",
+    "write_json",
+]
+
+CHECKPOINT = "checkpoint"
+LATEST = "latest.json"
+SEGMENTS = "segments.json"
+
+
+def write_json(path: Path, content: Any) -> None:
+    """Write ``content`` to ``path`` atomically (a temporary file renamed)."""
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "w") as file:
+        json.dump(content, file, indent=1)
+    os.replace(temporary, path)
+
+
+def read_checkpoint(folder: Path) -> dict[str, Any] | None:
+    """The newest checkpoint of the run in ``folder`` (``latest.json``), or None without a complete one."""
+    path = Path(folder) / CHECKPOINT / LATEST
+    try:
+        with open(path) as file:
+            state = json.load(file)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(state, dict) or not (path.parent / str(state.get("model", ""))).is_file():
+        return None
+    return state
+
+
+def read_segments(folder: Path) -> list[dict[str, Any]] | None:
+    """The segments of the run in ``folder`` (``segments.json``), or None for a run made in one piece before them."""
+    try:
+        with open(Path(folder) / SEGMENTS) as file:
+            segments = json.load(file)
+    except (OSError, ValueError):
+        return None
+    return segments if isinstance(segments, list) and segments else None
+
+
+def end_newest_transitions(buffer: Any) -> None:
+    """
+    Mark the newest transition of every env in a plain SB3 replay buffer as a time-limit truncation (``done`` and
+    ``timeout`` set, so that one-step targets still bootstrap from its next observation and SB3's n-step returns stop
+    there). sb3_t4's :class:`~sb3_t4.buffers.SequenceReplayBuffer` is marked by the algorithm itself when ``learn``
+    resets the environment.
+    """
+    if not all(hasattr(buffer, name) for name in ("pos", "full", "dones", "timeouts")):
+        return
+    if buffer.pos == 0 and not buffer.full:
+        return
+    newest = (buffer.pos - 1) % buffer.buffer_size
+    ended = buffer.dones[newest] > 0
+    buffer.timeouts[newest] = np.where(ended, buffer.timeouts[newest], 1.0)
+    buffer.dones[newest] = 1.0
+
+
+class RunCheckpoints(BaseCallback):
+    """
+    The runner's callback in a zoo process (passed with ``-params callback:...``; the process runs in the run folder):
+    on a resumed segment, puts the step counter back to the checkpoint's step; writes ``segments.json``; saves a
+    checkpoint every ``every`` env steps, between two rollouts (after the evaluation and the gradient steps of its step).
+
+    :param every: env steps between two checkpoints (0: none; a resumed segment still puts its step counter back)
+    :param segment: this process's zoo run folder name (``<env>_<k>``), for ``segments.json``
+    :param started: the process's start (``time.time()`` when the runner started it), for the compute time so far
+    :param resume: whether the process continues the run from ``checkpoint/latest.json`` (the model given to ``-i``)
+    """
+
+    def __init__(self, every: int, segment: str, started: float, resume: bool = False, verbose: int = 0):
+        super().__init__(verbose)
+        if every < 0:
+            raise ValueError(f"every must be >= 0, got {every}")
+        self.every, self.segment, self.started, self.resume = int(every), segment, float(started), bool(resume)
+        self.root = Path.cwd()
+        self.segments: list[dict[str, Any]] = []
+        self.before = 0.0  # compute time of the run before this segment
+        self.next_save = 0
+
+    def _on_training_start(self) -> None:
+        start = 0
+        if self.resume:
+            state = read_checkpoint(self.root)
+            if state is None:
+                raise RuntimeError(f"no checkpoint to resume from in {self.root / CHECKPOINT}")
+            start, self.before = int(state["steps"]), float(state["wall_time_s"])
+            self.segments = list(state["segments"])
+            # The zoo's learn() restarts the counter: put it back, so that the budget, the warm-up, the evaluation steps,
+            # the schedules and the logged steps go on from the checkpoint.
+            self.model.num_timesteps = start
+            self.model._num_timesteps_at_start = start
+            from sb3_t4.buffers import SequenceReplayBuffer
+
+            buffer = getattr(self.model, "replay_buffer", None)
+            if buffer is not None and not isinstance(buffer, SequenceReplayBuffer):
+                end_newest_transitions(buffer)
+        tensorboard = self.model.logger.get_dir() if self.model.logger is not None else None
+        self.segments.append(
+            {
+                "zoo": self.segment,
+                "tensorboard": os.path.relpath(tensorboard, self.root) if tensorboard else None,
+                "start": start,
+                "wall_time_s": round(self.before, 1),
+            }
+        )
+        write_json(self.root / SEGMENTS, self.segments)
+        self.next_save = (start // self.every + 1) * self.every if self.every else 0
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        steps = self.model.num_timesteps
+        if self.every and steps >= self.next_save and steps < self.model._total_timesteps:
+            self.save(steps)
+            self.next_save = (steps // self.every + 1) * self.every
+
+    def save(self, steps: int) -> None:
+        """Write the checkpoint of step ``steps``, then point ``latest.json`` at it and delete the older ones."""
+        folder = self.root / CHECKPOINT
+        name = f"step_{steps}"
+        temporary, target = folder / (name + ".tmp"), folder / name
+        shutil.rmtree(temporary, ignore_errors=True)
+        temporary.mkdir(parents=True)
+        self.model.save(temporary / "model.zip")
+        if hasattr(self.model, "save_replay_buffer"):
+            self.model.save_replay_buffer(temporary / "replay_buffer.pkl")
+        shutil.rmtree(target, ignore_errors=True)
+        temporary.rename(target)
+        state = {
+            "steps": steps,
+            "model": f"{name}/model.zip",
+            "wall_time_s": round(self.before + time.time() - self.started, 1),
+            "segments": self.segments,
+        }
+        write_json(folder / LATEST, state)
+        for old in folder.glob("step_*"):
+            if old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
+        if self.verbose:
+            print(f"Checkpoint at step {steps}: {target}")
