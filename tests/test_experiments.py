@@ -10,6 +10,7 @@ Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -660,8 +661,9 @@ def test_runner_end_to_end_with_resume(tmp_path):
 def test_a_stopped_run_goes_on_from_its_last_checkpoint(tmp_path):
     """
     ``--checkpoint-freq 200``: a grid stopped (SIGTERM) after a run's checkpoint at step 200 or later goes on from that
-    checkpoint with the same command; the run's evaluations are those of one run, its folder keeps no checkpoint once
-    done, and a checkpoint of another spec is not resumed (its run restarts from scratch).
+    checkpoint with the same command, here in another log dir that ``pack`` and ``unpack`` carried the run to; the
+    run's evaluations are those of one run, its folder keeps no checkpoint once done, and a checkpoint of another spec
+    is not resumed (its run restarts from scratch).
     """
     tiny = [
         "run",
@@ -706,6 +708,15 @@ def test_a_stopped_run_goes_on_from_its_last_checkpoint(tmp_path):
     stopped_at = read_checkpoint(folder)["steps"]
     assert not (folder / DONE).exists() and stopped_at in (200, 400)
 
+    # The run goes on in another log dir, from the archive that `pack` made of this one (another machine's, say).
+    packed = benchmark("pack", "--log-dir", "logs", "--out", "runs.tar.gz", cwd=tmp_path)
+    assert "0 finished runs, 1 unfinished runs with their newest checkpoint" in packed.stdout
+    assert benchmark("unpack", "runs.tar.gz", "--log-dir", "moved", cwd=tmp_path).returncode == 0
+    shutil.rmtree(tmp_path / "logs")
+    tiny[tiny.index("logs")] = "moved"
+    folder = tmp_path / "moved" / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
+    assert read_checkpoint(folder)["steps"] == stopped_at
+
     second = benchmark(*tiny, cwd=tmp_path)
     assert "runs 1/1 done" in second.stdout
     record = json.loads((folder / DONE).read_text())
@@ -713,7 +724,7 @@ def test_a_stopped_run_goes_on_from_its_last_checkpoint(tmp_path):
     assert record["wall_time_s"] > record["segments"][1]["wall_time_s"] > 0
     assert f"# resumed from the checkpoint at step {stopped_at}" in (folder / "train.log").read_text()
     assert not (folder / "checkpoint").exists()
-    (run,) = analysis.load_runs(tmp_path / "logs")
+    (run,) = analysis.load_runs(tmp_path / "moved")
     assert run.timesteps.tolist() == [100, 200, 300, 400, 500, 600]
     steps, _ = run.scalars["train/trace_length"]
     assert (np.diff(steps) > 0).all() and steps[-1] == 600

@@ -7,6 +7,8 @@ Benchmarks of sb3_t4 through RL Zoo: run a preset, then analyse its logs.
     python -m sb3_t4.experiments run --preset paper --backend ray --address auto     # or --backend slurm
     python -m sb3_t4.experiments tune --algo sac_t4 --env Hopper-v5 --workers 8 --n-trials 10 --steps 100000
     python -m sb3_t4.experiments discrepancy --model RUN_FOLDER --behaviours uniform pi --out DIR   # Figure 5, bottom
+    python -m sb3_t4.experiments pack --log-dir logs/benchmark --out runs.tar.gz    # finished runs and checkpoints,
+    python -m sb3_t4.experiments unpack runs.tar.gz --log-dir logs/benchmark        # to go on on another machine
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import argparse
 import shlex
 import signal
 import sys
+import tarfile
 from pathlib import Path
 
 from sb3_t4.experiments.backends import BackendError, add_backend_arguments, backend_from_arguments
@@ -86,6 +89,15 @@ def main(argv: list[str] | None = None) -> int:
 
     discrepancy_arguments(commands.add_parser("discrepancy", help="next-state discrepancy of P^pi and P^beta (Figure 5)"))
 
+    packing = commands.add_parser(
+        "pack", help="the finished runs and the newest checkpoints of the others in one tar file, for another machine"
+    )
+    packing.add_argument("--log-dir", default="logs/benchmark", help="root of the run folders (default: logs/benchmark)")
+    packing.add_argument("--out", required=True, help="the archive: a .tar, .tar.gz or .tar.xz file (replaced)")
+    unpacking = commands.add_parser("unpack", help="put the runs of a pack archive into a log dir, before run goes on")
+    unpacking.add_argument("archive", type=Path)
+    unpacking.add_argument("--log-dir", default="logs/benchmark", help="root of the run folders (default: logs/benchmark)")
+
     args = parser.parse_args(argv)
     command_line = "python -m sb3_t4.experiments " + " ".join(shlex.quote(arg) for arg in argv)
     if args.command == "list":
@@ -141,6 +153,28 @@ def main(argv: list[str] | None = None) -> int:
         return tune.main(args)
     if args.command == "discrepancy":
         return run_discrepancy(args, argv)
+    if args.command in ("pack", "unpack"):
+        from sb3_t4.experiments import archive
+
+        try:
+            if args.command == "pack":
+                packed = archive.pack(args.log_dir, args.out)
+                print(
+                    f"{args.out}: {len(packed['finished'])} finished runs, {len(packed['checkpoint'])} unfinished runs "
+                    f"with their newest checkpoint; left out {len(packed['left_out'])} unfinished runs without one"
+                )
+                for name in packed["left_out"]:
+                    print(f"    left out (no checkpoint): {name}")
+            else:
+                unpacked = archive.unpack(args.archive, args.log_dir)
+                print(
+                    f"{args.log_dir}: {len(unpacked['unpacked'])} runs unpacked, {len(unpacked['replaced'])} replaced by "
+                    f"the archive's (further on), {len(unpacked['kept'])} kept (as far or further on here)"
+                )
+        except (OSError, ValueError, tarfile.TarError) as error:
+            print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
+            return 2
+        return 0
     from sb3_t4.experiments.analysis import DuplicateRunError
     from sb3_t4.experiments.analysis import analyze as run_analysis
 
