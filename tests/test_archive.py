@@ -149,11 +149,12 @@ def test_pack_carries_finished_runs_and_the_newest_checkpoint_of_the_others(tmp_
     run_folder(logs, "finished", done=True)
     resumed = run_folder(logs, "resumed", checkpoint=300, steps=300)
     run_folder(logs, "fresh")
+    (run_folder(logs, "older") / "spec.json").unlink()  # a run of a runner before spec.json: found by its train.log
     packed = pack(logs, tmp_path / "runs.tar.gz")
     assert packed == {
         "finished": ["preset/finished/Env-v0/seed_0"],
         "checkpoint": ["preset/resumed/Env-v0/seed_0"],
-        "left_out": ["preset/fresh/Env-v0/seed_0"],
+        "left_out": ["preset/fresh/Env-v0/seed_0", "preset/older/Env-v0/seed_0"],
     }
     with tarfile.open(tmp_path / "runs.tar.gz") as tar:
         names = set(tar.getnames())

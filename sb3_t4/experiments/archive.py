@@ -170,7 +170,8 @@ def _is_layout(value: Any) -> bool:
 def _run_folders(log_dir: Path) -> Iterator[tuple[Path, str]]:
     """Every run folder under ``log_dir`` with its state: ``"finished"``, ``"checkpoint"`` or ``"unfinished"``."""
     seen: set[Path] = set()
-    for marker in sorted(log_dir.rglob("spec.json")) + sorted(log_dir.rglob(DONE)):
+    markers = [path for name in ("spec.json", DONE, "train.log") for path in log_dir.rglob(name)]
+    for marker in sorted(markers):
         folder = marker.parent
         if folder in seen or CHECKPOINT in folder.relative_to(log_dir).parts or "zoo" in folder.relative_to(log_dir).parts:
             continue
