@@ -1,0 +1,209 @@
+"""
+Every claim of the paper's Figure 4 that benchmarks/walker/README.md reads, by the rules it fixed before the runs
+finished ("How each claim will be read"), from the report that ``analyze`` wrote (``scores.csv``,
+``probability_of_improvement.csv``) and the runs' logged truncation lengths.
+
+    python benchmarks/walker/claims.py --report benchmarks/walker --log-dir /root/t4-bench/walker/logs \
+        --out benchmarks/walker/claims.md
+
+- Probabilities of improvement of T4 over each baseline: ``probability_of_improvement.csv`` as it is.
+- Those of SAC-PQL and SB3's ``n_steps=5`` over one-step SAC (not in the report, which compares T4 with the
+  baselines): computed here from ``scores.csv`` with the report's function and bootstrap (95% stratified CIs,
+  ``--reps`` resamples, seed 0).
+- Truncation length: the mean ``train/trace_length`` per seed in the first ``--window`` training steps after the
+  warm-up and in the last ``--window``; the spread is the larger of the two intervals' standard deviations of the seed
+  means (ddof 1), the stricter reading of the rule; the standard deviation of the per-seed change is given beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sb3_t4.experiments.analysis import load_runs
+from sb3_t4.experiments.analysis.scores import probability_of_improvement
+
+TAG = "train/trace_length"
+BASELINES = ("sac", "sac_n5", "sac_pql")
+NON_CONSERVATIVE = ("sac_pql", "sac_n5")
+T4_SAC = ("sac_t4", "sac_t4_coupling", "sac_t4_k20_c8")
+
+
+def reading(low: float, high: float) -> str:
+    """A claim that X is better than Y: supported when the CI of P(X > Y) lies above 0.5, contradicted below."""
+    return "supported" if low > 0.5 else "contradicted" if high < 0.5 else "undecided"
+
+
+def interval_mean(steps: np.ndarray, values: np.ndarray, low: int, high: int) -> float:
+    """The mean of the values logged at steps in ``(low, high]``."""
+    inside = (steps > low) & (steps <= high)
+    if not inside.any():
+        raise ValueError(f"no {TAG} logged in ({low}, {high}]")
+    return float(np.mean(values[inside]))
+
+
+def _csv(path: Path) -> pd.DataFrame:
+    return pd.read_csv(path, comment="#")
+
+
+def _p(row: pd.Series) -> str:
+    return f"{row.p_x_better:.2f} [{row.ci_low:.2f}, {row.ci_high:.2f}]"
+
+
+def t4_claims(poi: pd.DataFrame, lines: list[str]) -> None:
+    """Strong final performance and faster convergence, per T4 variant, against each SAC baseline."""
+    for score, claim in (("final", "consistently achieves strong performance"), ("auc", "converges faster")):
+        lines += [
+            f'### "SAC-T4 {claim}" ({score})',
+            "",
+            "| T4 variant | " + " | ".join(f"P(T4 > {base})" for base in BASELINES) + " | reading |",
+            "|---|---|---|---|---|",
+        ]
+        for t4 in T4_SAC:
+            rows = poi[(poi.score == score) & (poi.x == t4) & poi.y.isin(BASELINES)].set_index("y")
+            if len(rows) < len(BASELINES):
+                continue
+            readings = [reading(rows.loc[base].ci_low, rows.loc[base].ci_high) for base in BASELINES]
+            overall = (
+                "contradicted"
+                if "contradicted" in readings
+                else "supported"
+                if set(readings) == {"supported"}
+                else "undecided"
+            )
+            lines.append(f"| {t4} | " + " | ".join(_p(rows.loc[base]) for base in BASELINES) + f" | **{overall}** |")
+        lines.append("")
+    lines += [
+        "Score at 50% of the budget (given with the AUC reading):",
+        "",
+        "| T4 variant | " + " | ".join(f"P(T4 > {base})" for base in BASELINES) + " |",
+        "|---|---|---|---|",
+    ]
+    for t4 in T4_SAC:
+        rows = poi[(poi.score == "early_50") & (poi.x == t4) & poi.y.isin(BASELINES)].set_index("y")
+        if len(rows) == len(BASELINES):
+            lines.append(f"| {t4} | " + " | ".join(_p(rows.loc[base]) for base in BASELINES) + " |")
+    lines.append("")
+
+
+def backbone_claim(poi: pd.DataFrame, lines: list[str]) -> None:
+    """TQC-T4 against one-step TQC, on the final score and the AUC."""
+    rows = poi[(poi.x == "tqc_t4") & (poi.y == "tqc")].set_index("score")
+    if rows.empty:
+        return
+    lines += [
+        '### "T4 helps on another backbone" (TQC-T4 against TQC)',
+        "",
+        "| score | P(TQC-T4 > TQC) | reading |",
+        "|---|---|---|",
+    ]
+    for score in ("final", "auc", "early_50"):
+        if score in rows.index:
+            row = rows.loc[score]
+            lines.append(
+                f"| {score} | {_p(row)} | "
+                + (f"**{reading(row.ci_low, row.ci_high)}** |" if score != "early_50" else "(given) |")
+            )
+    lines.append("")
+
+
+def non_conservative_claim(scores: pd.DataFrame, reps: int, lines: list[str]) -> None:
+    """SAC-PQL and SB3's n_steps=5 against one-step SAC, final score: the claim is that they underperform it."""
+    envs = sorted(scores.env.unique())
+
+    def matrix(variant: str) -> np.ndarray:
+        table = scores[scores.variant == variant].pivot(index="seed", columns="env", values="final")
+        return table.dropna()[envs].to_numpy(dtype=float)
+
+    if "sac" not in set(scores.variant):
+        return
+    pairs = {f"{v} > sac": (matrix(v), matrix("sac")) for v in NON_CONSERVATIVE if v in set(scores.variant)}
+    found = probability_of_improvement(pairs, reps=reps)
+    lines += [
+        '### "Non-conservative methods ... often underperform even the one-step SAC baseline" (final)',
+        "",
+        "| method | seeds | P(method > one-step SAC) | reading of the claim |",
+        "|---|---|---|---|",
+    ]
+    for name, (point, low, high) in found.items():
+        method = name.split(" > ")[0]
+        # The claim is that the method is worse: supported when P(method > SAC) lies below 0.5.
+        claim = "supported" if high < 0.5 else "contradicted" if low > 0.5 else "undecided"
+        lines.append(f"| {method} | {len(pairs[name][0])} | {point:.2f} [{low:.2f}, {high:.2f}] | **{claim}** |")
+    lines.append("")
+
+
+def trace_claim(log_dirs: list[str], preset: str, warmup: int, window: int, lines: list[str]) -> None:
+    runs = [run for run in load_runs(log_dirs, preset=preset) if TAG in run.scalars and run.operator == "t4"]
+    lines += [
+        '### "The effective horizon contracts as the target policy aligns with the behavior policy"',
+        "",
+        f"Mean `{TAG}` per seed in env steps ({warmup}, {warmup + window}] (the first {window} training steps) and in "
+        f"the last {window} steps of each run; spread: the larger of the two intervals' standard deviations of the seed "
+        "means.",
+        "",
+        "| variant | seeds | first (per seed) | last (per seed) | first | last | change | spread | sd of change | reading |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for variant in sorted({run.variant for run in runs}):
+        mine = sorted((run for run in runs if run.variant == variant), key=lambda run: run.seed)
+        first = np.array([interval_mean(*run.scalars[TAG], warmup, warmup + window) for run in mine])
+        last = np.array(
+            [interval_mean(*run.scalars[TAG], int(run.record["steps"]) - window, int(run.record["steps"])) for run in mine]
+        )
+        change = float(last.mean() - first.mean())
+        if len(mine) > 1:
+            spread, sd_change = float(max(first.std(ddof=1), last.std(ddof=1))), float((last - first).std(ddof=1))
+            claim = "supported" if change < -spread else "contradicted" if change > spread else "undecided"
+        else:
+            spread, sd_change, claim = float("nan"), float("nan"), "undecided (one seed)"
+        lines.append(
+            f"| {variant} | {', '.join(str(run.seed) for run in mine)} | {', '.join(f'{v:.2f}' for v in first)} | "
+            f"{', '.join(f'{v:.2f}' for v in last)} | {first.mean():.2f} | {last.mean():.2f} | {change:+.2f} | "
+            f"{spread:.2f} | {sd_change:.2f} | **{claim}** |"
+        )
+    lines.append("")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    parser.add_argument("--report", type=Path, required=True, help="the folder analyze wrote")
+    parser.add_argument("--log-dir", nargs="+", required=True, help="the run folders' log dirs (truncation lengths)")
+    parser.add_argument("--preset", default="walker")
+    parser.add_argument("--reps", type=int, default=2000)
+    parser.add_argument("--warmup", type=int, default=10_000, help="learning_starts: the first interval starts there")
+    parser.add_argument("--window", type=int, default=10_000)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args(argv)
+
+    poi = _csv(args.report / "probability_of_improvement.csv")
+    scores = _csv(args.report / "scores.csv")
+    seeds = scores.groupby("variant").seed.nunique().to_dict()
+    lines = [
+        "# The claims of Figure 4, read by the rules of README.md",
+        "",
+        "Command: `python benchmarks/walker/claims.py " + " ".join(shlex.quote(a) for a in argv) + "`",
+        "",
+        "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(seeds.items())) + ". A CI is the "
+        "95% stratified-bootstrap interval; P(X > Y) > 0.5 favours X.",
+        "",
+    ]
+    t4_claims(poi, lines)
+    non_conservative_claim(scores, args.reps, lines)
+    trace_claim(args.log_dir, args.preset, args.warmup, args.window, lines)
+    backbone_claim(poi, lines)
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
