@@ -176,10 +176,9 @@ def test_pack_carries_finished_runs_and_the_newest_checkpoint_of_the_others(tmp_
         load_from_pkl(resumed / "checkpoint" / "step_300" / "replay_buffer.pkl"),
         load_from_pkl(copy / "checkpoint" / "step_300" / "replay_buffer.pkl"),
     )
-    assert (
-        not list(copy.rglob(COMPACT))
-        and (copy / "checkpoint" / "latest.json").read_text() == (resumed / "checkpoint" / "latest.json").read_text()
-    )
+    assert not list(copy.rglob(COMPACT))
+    latest = json.loads((copy / "checkpoint" / "latest.json").read_text())
+    assert latest == json.loads((resumed / "checkpoint" / "latest.json").read_text())
     assert (moved / "preset" / "finished" / "Env-v0" / "seed_0" / "zoo" / "sac_t4" / "Env-v0_1" / "evaluations.npz").is_file()
     assert not list(moved.rglob("*.unpacking"))
 
@@ -241,3 +240,13 @@ def test_the_pack_command_says_what_it_carried(tmp_path, capsys):
     assert "left out (no checkpoint): preset/fresh/Env-v0/seed_0" in out
     assert experiments_main(["unpack", str(tmp_path / "runs.tar.xz"), "--log-dir", str(tmp_path / "new")]) == 0
     assert "1 runs unpacked, 0 replaced" in capsys.readouterr().out
+
+
+def test_a_failed_pack_leaves_no_archive_behind(tmp_path):
+    logs = tmp_path / "logs"
+    folder = run_folder(logs, "resumed", checkpoint=300, steps=30)
+    (folder / "checkpoint" / "step_300" / "replay_buffer.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(ValueError, match="cannot read the replay buffer"):
+        pack(logs, tmp_path / "runs.tar.gz")
+    assert list(tmp_path.glob("runs.tar.gz*")) == []
+    assert experiments_main(["pack", "--log-dir", str(logs), "--out", str(tmp_path / "runs.tar.gz")]) == 2

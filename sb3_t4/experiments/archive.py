@@ -23,10 +23,12 @@ run, as far or further on) and its copy in the archive is not unpacked.
 from __future__ import annotations
 
 import io
+import json
 import os
 import pickle
 import shutil
 import tarfile
+import time
 from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -198,41 +200,60 @@ def pack(log_dir: str | Path, out: str | Path) -> dict[str, list[str]]:
         raise ValueError(f"the archive's name must end in .tar, .tar.gz or .tar.xz, got {out.name}")
     packed: dict[str, list[str]] = {"finished": [], "checkpoint": [], "left_out": []}
     temporary = out.with_name(out.name + ".tmp")
-    with tarfile.open(temporary, mode) as tar:
-        for folder, state in _run_folders(log_dir):
-            name = folder.relative_to(log_dir).as_posix()
-            if state == "unfinished":
-                packed["left_out"].append(name)
-                continue
-            newest = None
-            if state == "checkpoint":
-                checkpoint = read_checkpoint(folder)
-                assert checkpoint is not None
-                newest = (folder / CHECKPOINT / checkpoint["model"]).parent
-            for path in sorted(folder.rglob("*")):
-                if not path.is_file() or path.name.endswith(".tmp"):
+    try:
+        with tarfile.open(temporary, mode) as tar:
+            for folder, state in _run_folders(log_dir):
+                name = folder.relative_to(log_dir).as_posix()
+                if state == "unfinished":
+                    packed["left_out"].append(name)
                     continue
-                relative = path.relative_to(folder)
-                inside = relative.parts[0] == CHECKPOINT
-                if inside and not (path.name == LATEST and len(relative.parts) == 2):
-                    if newest is None or path.parent != newest or path.name == BUFFER:
+                newest = None
+                if state == "checkpoint":
+                    checkpoint = read_checkpoint(folder)
+                    assert checkpoint is not None
+                    newest = (folder / CHECKPOINT / checkpoint["model"]).parent
+                for path in sorted(folder.rglob("*")):
+                    if not path.is_file() or path.name.endswith(".tmp"):
                         continue
-                elif path.suffix == ".zip":
-                    continue
-                tar.add(path, arcname=f"{name}/{relative.as_posix()}", recursive=False)
-            if newest is not None and (newest / BUFFER).is_file():
-                from stable_baselines3.common.save_util import load_from_pkl
-
-                data = io.BytesIO()
-                np.savez(data, **compact_buffer(load_from_pkl(newest / BUFFER)))
-                info = tarfile.TarInfo(f"{name}/{(newest / COMPACT).relative_to(folder).as_posix()}")
-                info.size = data.tell()
-                info.mtime = int((newest / BUFFER).stat().st_mtime)
-                data.seek(0)
-                tar.addfile(info, data)
-            packed[state].append(name)
+                    relative = path.relative_to(folder)
+                    if relative.parts[0] == CHECKPOINT:  # the newest checkpoint's model; latest.json as read above
+                        if newest is None or path.parent != newest or path.name == BUFFER:
+                            continue
+                    elif path.suffix == ".zip":
+                        continue
+                    tar.add(path, arcname=f"{name}/{relative.as_posix()}", recursive=False)
+                if newest is not None:
+                    if (newest / BUFFER).is_file():
+                        _add_bytes(
+                            tar, f"{name}/{(newest / COMPACT).relative_to(folder).as_posix()}", _compact_file(newest / BUFFER)
+                        )
+                    _add_bytes(tar, f"{name}/{CHECKPOINT}/{LATEST}", json.dumps(checkpoint, indent=1).encode())
+                packed[state].append(name)
+    except BaseException:
+        # A checkpoint replaced while it was read (the run goes on beside pack), an interruption: no half archive.
+        temporary.unlink(missing_ok=True)
+        raise
     os.replace(temporary, out)
     return packed
+
+
+def _compact_file(path: Path) -> bytes:
+    """The ``.npz`` bytes of the compact form of the replay buffer pickled at ``path``."""
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    try:
+        buffer = load_from_pkl(path)
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
+        raise ValueError(f"cannot read the replay buffer {path}: {error!r}") from error
+    data = io.BytesIO()
+    np.savez(data, **compact_buffer(buffer))
+    return data.getvalue()
+
+
+def _add_bytes(tar: tarfile.TarFile, name: str, content: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime = len(content), int(time.time())
+    tar.addfile(info, io.BytesIO(content))
 
 
 def _safe(member: tarfile.TarInfo) -> bool:
