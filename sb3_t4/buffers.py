@@ -194,12 +194,7 @@ class SequenceReplayBuffer(ReplayBuffer):
         The algorithms call it when ``learn()`` resets the environment, e.g. after a model and its buffer are loaded.
         A transition that already ended its episode keeps its flags.
         """
-        if self.pos == 0 and not self.full:
-            return
-        newest = (self.pos - 1) % self.buffer_size
-        ended = self.dones[newest] > 0
-        self.timeouts[newest] = np.where(ended, self.timeouts[newest], 1.0)
-        self.dones[newest] = 1.0
+        end_newest_transitions(self)
 
     def _start_indices(self, batch_size: int) -> np.ndarray:
         """Uniform start positions over the written transitions, as SB3 draws them."""
@@ -324,6 +319,20 @@ class SequenceReplayBuffer(ReplayBuffer):
         observations = cast(np.ndarray, self._normalize_obs(_take(self.observations, flat), env))
         next_observations = cast(np.ndarray, self._normalize_obs(_take(next_obs, next_flat), env))
         return self.to_torch(observations, copy=False), self.to_torch(next_observations, copy=False)
+
+
+def end_newest_transitions(buffer: ReplayBuffer) -> None:
+    """
+    Mark the newest stored transition of every env of an SB3 replay buffer (or a subclass) as a time-limit truncation:
+    ``done`` and ``timeout`` set, so that its one-step target still bootstraps from its next observation while SB3's
+    n-step returns and sb3_t4's segments stop there. A transition that already ended its episode keeps its flags.
+    """
+    if buffer.pos == 0 and not buffer.full:
+        return
+    newest = (buffer.pos - 1) % buffer.buffer_size
+    ended = buffer.dones[newest] > 0
+    buffer.timeouts[newest] = np.where(ended, buffer.timeouts[newest], 1.0)
+    buffer.dones[newest] = 1.0
 
 
 def _take(storage: np.ndarray, flat: np.ndarray) -> np.ndarray:

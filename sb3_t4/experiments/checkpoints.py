@@ -35,7 +35,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 __all__ = [
@@ -92,12 +91,9 @@ def end_newest_transitions(buffer: Any) -> None:
     """
     if not all(hasattr(buffer, name) for name in ("pos", "full", "dones", "timeouts")):
         return
-    if buffer.pos == 0 and not buffer.full:
-        return
-    newest = (buffer.pos - 1) % buffer.buffer_size
-    ended = buffer.dones[newest] > 0
-    buffer.timeouts[newest] = np.where(ended, buffer.timeouts[newest], 1.0)
-    buffer.dones[newest] = 1.0
+    from sb3_t4 import buffers
+
+    buffers.end_newest_transitions(buffer)
 
 
 class RunCheckpoints(BaseCallback):
