@@ -183,7 +183,7 @@ def test_pack_carries_finished_runs_and_the_newest_checkpoint_of_the_others(tmp_
     assert not list(moved.rglob("*.unpacking"))
 
 
-def test_unpack_keeps_whichever_copy_of_a_run_is_further_on(tmp_path):
+def test_unpack_keeps_whichever_copy_of_a_run_is_further_on(tmp_path, monkeypatch):
     logs, here = tmp_path / "logs", tmp_path / "here"
     run_folder(logs, "finished", done=True)
     run_folder(logs, "ahead_there", checkpoint=400, steps=50)
@@ -194,12 +194,25 @@ def test_unpack_keeps_whichever_copy_of_a_run_is_further_on(tmp_path):
     run_folder(here, "ahead_there")  # from step 0 here, no checkpoint yet: replaced
     run_folder(here, "ahead_here", checkpoint=600, steps=50)  # kept
     run_folder(here, "same", checkpoint=200, steps=50)  # kept
+    extracted = []
+    extractfile = tarfile.TarFile.extractfile
+
+    def recording(tar, member):
+        extracted.append(getattr(member, "name", member))
+        return extractfile(tar, member)
+
+    monkeypatch.setattr(tarfile.TarFile, "extractfile", recording)
     result = unpack(tmp_path / "runs.tar", here)
     assert result == {
         "unpacked": [],
         "replaced": ["preset/ahead_there/Env-v0/seed_0", "preset/finished/Env-v0/seed_0"],
         "kept": ["preset/ahead_here/Env-v0/seed_0", "preset/same/Env-v0/seed_0"],
     }
+    # A kept run is decided from the archive's latest.json alone: none of its other files is extracted.
+    for run in result["kept"]:
+        assert [name for name in extracted if name.startswith(run + "/")] == [f"{run}/checkpoint/latest.json"]
+    assert any(name.endswith("replay_buffer.compact.npz") for name in extracted)  # the replaced runs' are
+    assert not list(here.rglob("*.unpacking"))
     assert (here / "preset" / "finished" / "Env-v0" / "seed_0" / "done.json").is_file()
     assert not (here / "preset" / "finished" / "Env-v0" / "seed_0" / "checkpoint").exists()
     assert (

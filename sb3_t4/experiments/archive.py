@@ -269,6 +269,23 @@ def _progress(folder: Path) -> float:
     return float(checkpoint["steps"]) if checkpoint is not None else -1.0
 
 
+def _archived_progress(tar: tarfile.TarFile, names: set[str], run: str) -> float:
+    """:func:`_progress` of the copy of ``run`` in ``tar``, read from its members without extracting them."""
+    if f"{run}/{DONE}" in names:
+        return float("inf")
+    latest = f"{run}/{CHECKPOINT}/{LATEST}"
+    if latest not in names:
+        return -1.0
+    source = tar.extractfile(latest)
+    try:
+        state = json.load(source) if source is not None else None
+    except ValueError:
+        return -1.0
+    if not isinstance(state, dict) or f"{run}/{CHECKPOINT}/{state.get('model', '')}" not in names:
+        return -1.0
+    return float(state.get("steps", -1))
+
+
 def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:
     """
     Put the runs of ``archive`` (written by :func:`pack`, or a plain tar of finished run folders) into ``log_dir``,
@@ -293,9 +310,13 @@ def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:
                 if member.name.endswith(f"/{DONE}") or member.name.endswith(f"/{CHECKPOINT}/{LATEST}")
             }
         )
+        names = {member.name for member in members}
         for run in runs:
-            staging = log_dir / (run + ".unpacking")
-            shutil.rmtree(staging, ignore_errors=True)
+            local, staging = log_dir / run, log_dir / (run + ".unpacking")
+            shutil.rmtree(staging, ignore_errors=True)  # left by an unpack that was stopped
+            if local.exists() and _progress(local) >= _archived_progress(tar, names, run):
+                done["kept"].append(run)
+                continue
             for member in members:
                 if member.name.startswith(run + "/"):
                     target = staging / member.name[len(run) + 1 :]
@@ -305,11 +326,6 @@ def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:
                     with open(target, "wb") as file:
                         shutil.copyfileobj(source, file)
                     os.utime(target, (member.mtime, member.mtime))
-            local = log_dir / run
-            if local.exists() and _progress(local) >= _progress(staging):
-                shutil.rmtree(staging)
-                done["kept"].append(run)
-                continue
             for compact in staging.rglob(COMPACT):
                 from stable_baselines3.common.save_util import save_to_pkl
 
