@@ -13,6 +13,8 @@ finished ("How each claim will be read"), from the report that ``analyze`` wrote
 - Truncation length: the mean ``train/trace_length`` per seed in the first ``--window`` training steps after the
   warm-up and in the last ``--window``; the spread is the larger of the two intervals' standard deviations of the seed
   means (ddof 1), the stricter reading of the rule; the standard deviation of the per-seed change is given beside it.
+- TQC-T4 against TQC: the probabilities of improvement of the report, and (not a claim) the ratio of the median run
+  times per machine, from ``wall_times.csv``.
 """
 
 from __future__ import annotations
@@ -91,11 +93,11 @@ def t4_claims(poi: pd.DataFrame, lines: list[str]) -> None:
     lines.append("")
 
 
-def backbone_claim(poi: pd.DataFrame, lines: list[str]) -> None:
-    """TQC-T4 against one-step TQC, on the final score and the AUC."""
+def backbone_claim(poi: pd.DataFrame, lines: list[str]) -> bool:
+    """TQC-T4 against one-step TQC, on the final score and the AUC; False when the report does not compare them."""
     rows = poi[(poi.x == "tqc_t4") & (poi.y == "tqc")].set_index("score")
     if rows.empty:
-        return
+        return False
     lines += [
         '### "T4 helps on another backbone" (TQC-T4 against TQC)',
         "",
@@ -110,6 +112,32 @@ def backbone_claim(poi: pd.DataFrame, lines: list[str]) -> None:
                 + (f"**{reading(row.ci_low, row.ci_high)}** |" if score != "early_50" else "(given) |")
             )
     lines.append("")
+    return True
+
+
+def backbone_wall_clock(walls: pd.DataFrame, lines: list[str]) -> None:
+    """TQC-T4's median run time over one-step TQC's, per machine (hardware and package version) that ran both."""
+    both = walls[walls.variant.isin(("tqc", "tqc_t4"))]
+    rows = []
+    for machine, runs in both.groupby("machine", sort=True):
+        minutes = {v: runs[runs.variant == v].wall_time_s.to_numpy() / 60 for v in ("tqc", "tqc_t4")}
+        if all(len(m) for m in minutes.values()):
+            ratio = np.median(minutes["tqc_t4"]) / np.median(minutes["tqc"])
+            rows.append(
+                f"| {machine} | {len(minutes['tqc'])} | {np.median(minutes['tqc']):.1f} | {len(minutes['tqc_t4'])} | "
+                f"{np.median(minutes['tqc_t4']):.1f} | {ratio:.2f}x |"
+            )
+    if not rows:
+        return
+    lines += [
+        "Wall clock (not read as a claim): median minutes per run, from `wall_times.csv` (a resumed run counts the "
+        "compute time of its segments); the README says how the runs shared the machine.",
+        "",
+        "| machine | TQC runs | TQC median | TQC-T4 runs | TQC-T4 median | TQC-T4 / TQC |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
 
 
 def non_conservative_claim(scores: pd.DataFrame, reps: int, lines: list[str]) -> None:
@@ -197,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     t4_claims(poi, lines)
     non_conservative_claim(scores, args.reps, lines)
     trace_claim(args.log_dir, args.preset, args.warmup, args.window, lines)
-    backbone_claim(poi, lines)
+    if backbone_claim(poi, lines):
+        backbone_wall_clock(_csv(args.report / "wall_times.csv"), lines)
     text = "\n".join(lines)
     print(text)
     if args.out:
