@@ -15,6 +15,8 @@ finished ("How each claim will be read"), from the report that ``analyze`` wrote
   means (ddof 1), the stricter reading of the rule; the standard deviation of the per-seed change is given beside it.
 - TQC-T4 against TQC: the probabilities of improvement of the report, and (not a claim) the ratio of the median run
   times per machine, from ``wall_times.csv``.
+
+A reading made on fewer seeds than the preset's (runs still going) is marked interim, with the fewest seeds it used.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import pandas as pd
 
 from sb3_t4.experiments.analysis import load_runs
 from sb3_t4.experiments.analysis.scores import probability_of_improvement
+from sb3_t4.experiments.presets import get_preset
 
 TAG = "train/trace_length"
 BASELINES = ("sac", "sac_n5", "sac_pql")
@@ -53,11 +56,22 @@ def _csv(path: Path) -> pd.DataFrame:
     return pd.read_csv(path, comment="#")
 
 
+class Seeds:
+    """Seeds finished per variant, and the preset's number: a reading on fewer is marked interim."""
+
+    def __init__(self, found: dict[str, int], expected: int) -> None:
+        self.found, self.expected = found, expected
+
+    def mark(self, *variants: str) -> str:
+        fewest = min(self.found.get(variant, 0) for variant in variants)
+        return f" (interim: {fewest} of {self.expected} seeds)" if fewest < self.expected else ""
+
+
 def _p(row: pd.Series) -> str:
     return f"{row.p_x_better:.2f} [{row.ci_low:.2f}, {row.ci_high:.2f}]"
 
 
-def t4_claims(poi: pd.DataFrame, lines: list[str]) -> None:
+def t4_claims(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> None:
     """Strong final performance and faster convergence, per T4 variant, against each SAC baseline."""
     for score, claim in (("final", "consistently achieves strong performance"), ("auc", "converges faster")):
         lines += [
@@ -78,7 +92,11 @@ def t4_claims(poi: pd.DataFrame, lines: list[str]) -> None:
                 if set(readings) == {"supported"}
                 else "undecided"
             )
-            lines.append(f"| {t4} | " + " | ".join(_p(rows.loc[base]) for base in BASELINES) + f" | **{overall}** |")
+            lines.append(
+                f"| {t4} | "
+                + " | ".join(_p(rows.loc[base]) for base in BASELINES)
+                + f" | **{overall}**{seeds.mark(t4, *BASELINES)} |"
+            )
         lines.append("")
     lines += [
         "Score at 50% of the budget (given with the AUC reading):",
@@ -93,7 +111,7 @@ def t4_claims(poi: pd.DataFrame, lines: list[str]) -> None:
     lines.append("")
 
 
-def backbone_claim(poi: pd.DataFrame, lines: list[str]) -> bool:
+def backbone_claim(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> bool:
     """TQC-T4 against one-step TQC, on the final score and the AUC; False when the report does not compare them."""
     rows = poi[(poi.x == "tqc_t4") & (poi.y == "tqc")].set_index("score")
     if rows.empty:
@@ -109,7 +127,11 @@ def backbone_claim(poi: pd.DataFrame, lines: list[str]) -> bool:
             row = rows.loc[score]
             lines.append(
                 f"| {score} | {_p(row)} | "
-                + (f"**{reading(row.ci_low, row.ci_high)}** |" if score != "early_50" else "(given) |")
+                + (
+                    f"**{reading(row.ci_low, row.ci_high)}**{seeds.mark('tqc', 'tqc_t4')} |"
+                    if score != "early_50"
+                    else "(given) |"
+                )
             )
     lines.append("")
     return True
@@ -140,7 +162,7 @@ def backbone_wall_clock(walls: pd.DataFrame, lines: list[str]) -> None:
     ]
 
 
-def non_conservative_claim(scores: pd.DataFrame, reps: int, lines: list[str]) -> None:
+def non_conservative_claim(scores: pd.DataFrame, reps: int, seeds: Seeds, lines: list[str]) -> None:
     """SAC-PQL and SB3's n_steps=5 against one-step SAC, final score: the claim is that they underperform it."""
     envs = sorted(scores.env.unique())
 
@@ -162,11 +184,14 @@ def non_conservative_claim(scores: pd.DataFrame, reps: int, lines: list[str]) ->
         method = name.split(" > ")[0]
         # The claim is that the method is worse: supported when P(method > SAC) lies below 0.5.
         claim = "supported" if high < 0.5 else "contradicted" if low > 0.5 else "undecided"
-        lines.append(f"| {method} | {len(pairs[name][0])} | {point:.2f} [{low:.2f}, {high:.2f}] | **{claim}** |")
+        lines.append(
+            f"| {method} | {len(pairs[name][0])} | {point:.2f} [{low:.2f}, {high:.2f}] | "
+            f"**{claim}**{seeds.mark(method, 'sac')} |"
+        )
     lines.append("")
 
 
-def trace_claim(log_dirs: list[str], preset: str, warmup: int, window: int, lines: list[str]) -> None:
+def trace_claim(log_dirs: list[str], preset: str, warmup: int, window: int, seeds: Seeds, lines: list[str]) -> None:
     runs = [run for run in load_runs(log_dirs, preset=preset) if TAG in run.scalars and run.operator == "t4"]
     lines += [
         '### "The effective horizon contracts as the target policy aligns with the behavior policy"',
@@ -188,12 +213,13 @@ def trace_claim(log_dirs: list[str], preset: str, warmup: int, window: int, line
         if len(mine) > 1:
             spread, sd_change = float(max(first.std(ddof=1), last.std(ddof=1))), float((last - first).std(ddof=1))
             claim = "supported" if change < -spread else "contradicted" if change > spread else "undecided"
+            claim = f"**{claim}**{seeds.mark(variant)}"
         else:
-            spread, sd_change, claim = float("nan"), float("nan"), "undecided (one seed)"
+            spread, sd_change, claim = float("nan"), float("nan"), "**undecided** (one seed)"
         lines.append(
             f"| {variant} | {', '.join(str(run.seed) for run in mine)} | {', '.join(f'{v:.2f}' for v in first)} | "
             f"{', '.join(f'{v:.2f}' for v in last)} | {first.mean():.2f} | {last.mean():.2f} | {change:+.2f} | "
-            f"{spread:.2f} | {sd_change:.2f} | **{claim}** |"
+            f"{spread:.2f} | {sd_change:.2f} | {claim} |"
         )
     lines.append("")
 
@@ -212,20 +238,21 @@ def main(argv: list[str] | None = None) -> int:
 
     poi = _csv(args.report / "probability_of_improvement.csv")
     scores = _csv(args.report / "scores.csv")
-    seeds = scores.groupby("variant").seed.nunique().to_dict()
+    found = scores.groupby("variant").seed.nunique().to_dict()
+    seeds = Seeds(found, len(get_preset(args.preset).seeds))
     lines = [
         "# The claims of Figure 4, read by the rules of README.md",
         "",
         "Command: `python benchmarks/walker/claims.py " + " ".join(shlex.quote(a) for a in argv) + "`",
         "",
-        "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(seeds.items())) + ". A CI is the "
+        "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(found.items())) + ". A CI is the "
         "95% stratified-bootstrap interval; P(X > Y) > 0.5 favours X.",
         "",
     ]
-    t4_claims(poi, lines)
-    non_conservative_claim(scores, args.reps, lines)
-    trace_claim(args.log_dir, args.preset, args.warmup, args.window, lines)
-    if backbone_claim(poi, lines):
+    t4_claims(poi, seeds, lines)
+    non_conservative_claim(scores, args.reps, seeds, lines)
+    trace_claim(args.log_dir, args.preset, args.warmup, args.window, seeds, lines)
+    if backbone_claim(poi, seeds, lines):
         backbone_wall_clock(_csv(args.report / "wall_times.csv"), lines)
     text = "\n".join(lines)
     print(text)
