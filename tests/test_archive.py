@@ -15,7 +15,8 @@ from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 
 from sb3_t4.buffers import SequenceReplayBuffer
 from sb3_t4.experiments.__main__ import main as experiments_main
-from sb3_t4.experiments.archive import COMPACT, compact_buffer, expand_buffer, pack, unpack
+from sb3_t4.experiments.archive import COMPACT, _archived_progress, _progress, compact_buffer, expand_buffer, pack, unpack
+from sb3_t4.experiments.checkpoints import read_checkpoint
 
 BOX = gym.spaces.Box(-1.0, 1.0, (5,), dtype=np.float64)
 ACTIONS = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
@@ -223,6 +224,35 @@ def test_unpack_keeps_whichever_copy_of_a_run_is_further_on(tmp_path, monkeypatc
         json.loads((here / "preset" / "ahead_here" / "Env-v0" / "seed_0" / "checkpoint" / "latest.json").read_text())["steps"]
         == 600
     )
+
+
+@pytest.mark.parametrize(
+    "latest",
+    [
+        {"steps": 300, "model": "step_999/model.zip"},  # its model is missing
+        {"model": "step_300/model.zip"},
+        {"steps": "300", "model": "step_300/model.zip"},
+        {"steps": True, "model": "step_300/model.zip"},
+        ["steps", 300],
+        "{not json",
+    ],
+)
+def test_a_run_is_as_far_on_in_an_archive_as_in_its_folder(tmp_path, latest):
+    run = run_folder(tmp_path / "logs", "broken", checkpoint=300, steps=10)
+    name = "preset/broken/Env-v0/seed_0"
+
+    def both() -> tuple[float, float]:
+        with tarfile.open(tmp_path / "runs.tar", "w") as tar:
+            tar.add(run, arcname=name)
+        with tarfile.open(tmp_path / "runs.tar") as tar:
+            return _progress(run), _archived_progress(tar, set(tar.getnames()), name)
+
+    assert both() == (300.0, 300.0)
+    (run / "checkpoint" / "latest.json").write_text(latest if isinstance(latest, str) else json.dumps(latest))
+    assert read_checkpoint(run) is None
+    assert both() == (-1.0, -1.0)
+    (run / "done.json").write_text("{}")  # finished: further on than any checkpoint, whatever latest.json says
+    assert both() == (float("inf"), float("inf"))
 
 
 def test_pack_and_unpack_refuse_what_they_cannot_carry(tmp_path, capsys):

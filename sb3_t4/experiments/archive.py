@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, read_checkpoint
+from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, run_progress
 
 __all__ = ["compact_buffer", "expand_buffer", "pack", "unpack"]
 
@@ -262,28 +262,23 @@ def _safe(member: tarfile.TarInfo) -> bool:
 
 
 def _progress(folder: Path) -> float:
-    """How far the run in ``folder`` is: infinite once finished, its checkpoint's step, or -1 (nothing to go on from)."""
-    if (folder / DONE).is_file():
-        return float("inf")
-    checkpoint = read_checkpoint(folder)
-    return float(checkpoint["steps"]) if checkpoint is not None else -1.0
+    """How far the run in ``folder`` is (:func:`~sb3_t4.experiments.checkpoints.run_progress`)."""
+    return run_progress((folder / DONE).is_file(), lambda: read_checkpoint(folder))
 
 
 def _archived_progress(tar: tarfile.TarFile, names: set[str], run: str) -> float:
     """:func:`_progress` of the copy of ``run`` in ``tar``, read from its members without extracting them."""
-    if f"{run}/{DONE}" in names:
-        return float("inf")
-    latest = f"{run}/{CHECKPOINT}/{LATEST}"
-    if latest not in names:
-        return -1.0
-    source = tar.extractfile(latest)
-    try:
-        state = json.load(source) if source is not None else None
-    except ValueError:
-        return -1.0
-    if not isinstance(state, dict) or f"{run}/{CHECKPOINT}/{state.get('model', '')}" not in names:
-        return -1.0
-    return float(state.get("steps", -1))
+
+    def checkpoint() -> dict[str, Any] | None:
+        latest = f"{run}/{CHECKPOINT}/{LATEST}"
+        source = tar.extractfile(latest) if latest in names else None
+        try:
+            state = json.load(source) if source is not None else None
+        except ValueError:
+            return None
+        return checkpoint_state(state, lambda model: f"{run}/{CHECKPOINT}/{model}" in names)
+
+    return run_progress(f"{run}/{DONE}" in names, checkpoint)
 
 
 def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:

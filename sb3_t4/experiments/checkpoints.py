@@ -32,6 +32,7 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +42,10 @@ __all__ = [
     "CHECKPOINT",
     "SEGMENTS",
     "RunCheckpoints",
+    "checkpoint_state",
     "read_checkpoint",
     "read_segments",
+    "run_progress",
     "write_json",
 ]
 
@@ -59,6 +62,17 @@ def write_json(path: Path, content: Any) -> None:
     os.replace(temporary, path)
 
 
+def checkpoint_state(state: Any, has_model: Callable[[str], bool]) -> dict[str, Any] | None:
+    """
+    ``state``, a parsed ``latest.json``, if it describes a complete checkpoint: a dict with an integer ``steps`` whose
+    ``model`` exists by ``has_model`` (called with the model's path relative to the checkpoint folder); None otherwise.
+    Shared by a run folder on disk (:func:`read_checkpoint`) and a run in an archive, whose members are not extracted.
+    """
+    if not isinstance(state, dict) or isinstance(state.get("steps"), bool) or not isinstance(state.get("steps"), int):
+        return None
+    return state if has_model(str(state.get("model", ""))) else None
+
+
 def read_checkpoint(folder: Path) -> dict[str, Any] | None:
     """The newest checkpoint of the run in ``folder`` (``latest.json``), or None without a complete one."""
     path = Path(folder) / CHECKPOINT / LATEST
@@ -67,9 +81,18 @@ def read_checkpoint(folder: Path) -> dict[str, Any] | None:
             state = json.load(file)
     except (OSError, ValueError):
         return None
-    if not isinstance(state, dict) or not (path.parent / str(state.get("model", ""))).is_file():
-        return None
-    return state
+    return checkpoint_state(state, lambda model: (path.parent / model).is_file())
+
+
+def run_progress(finished: bool, checkpoint: Callable[[], dict[str, Any] | None]) -> float:
+    """
+    How far a run is, to compare two copies of it: infinite once ``finished``, otherwise the step of its complete
+    checkpoint (``checkpoint()``, only called for an unfinished run), or -1 without one (nothing to go on from).
+    """
+    if finished:
+        return float("inf")
+    state = checkpoint()
+    return float(state["steps"]) if state is not None else -1.0
 
 
 def read_segments(folder: Path) -> list[dict[str, Any]] | None:
