@@ -11,10 +11,24 @@ complete and pruned trials). Without ``--storage`` the study is an Optuna journa
 ``<log-dir>/<study>/study.log``, which needs no database; on several machines it must be on a shared filesystem (or
 pass an RDB URL such as ``postgresql://...``).
 
-When the workers are done the driver prints the best trial, its parameters and the command that retrains it with the
-zoo's ``--trial-id``. The zoo ignores ``--trial-id 0`` (it tests the id for truth), so a study created here starts with
-one placeholder trial (state FAIL, user attribute ``placeholder``) that takes number 0: every real trial has an id the
-zoo accepts. For a best trial 0 of a study made elsewhere, the printed command passes its parameters with ``-params``.
+``--search-space trace`` keeps every backbone hyperparameter of the YAML and tunes the trace parameters alone (for
+SB3's own ``sac``, ``td3`` and ``tqc``: ``n_steps``), and enqueues the packaged configuration as the study's first
+trial (:mod:`sb3_t4.zoo.samplers`). The zoo's own algorithms read the backbone's entry of sb3_t4's ``<algo>_t4.yml``
+without its trace keys (written to ``<log-dir>/<study>/baseline.yml`` and passed as ``-conf``), so that a baseline
+study and an operator's share every other hyperparameter.
+
+A study that was stopped (its driver and workers killed) and is started again first marks FAIL the trials that were
+RUNNING with no live worker, and enqueues their parameters again (:func:`sb3_t4.zoo.trials.fail_dead_trials`): on the
+machine that ran them a dead worker is known at once, elsewhere by its heartbeat. The same check runs with every
+progress line, so a second driver on the same study never fails the first one's live trials, and a dead worker on
+another machine is noticed while the study goes on. ``--max-total-trials`` therefore counts finished trials (complete
+and pruned) and the live running ones.
+
+When the workers are done the driver prints the trial counts as the storage holds them, the best trial, its parameters
+and the command that retrains it with the zoo's ``--trial-id``. The zoo ignores ``--trial-id 0`` (it tests the id for
+truth), so a study created here starts with one placeholder trial (state FAIL, user attribute ``placeholder``) that
+takes number 0: every real trial has an id the zoo accepts. For a best trial 0 of a study made elsewhere, the printed
+command passes its parameters with ``-params``.
 """
 
 from __future__ import annotations
@@ -26,7 +40,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,12 +53,14 @@ from sb3_t4.experiments.backends import (
     parse_slurm_time,
     run_command,
 )
-from sb3_t4.experiments.runner import single_thread_env
+from sb3_t4.experiments.runner import baseline_config, is_zoo_baseline, parent_death_kill, single_thread_env
 
 __all__ = ["add_arguments", "main", "open_storage", "retrain_command", "tune", "worker_arguments"]
 
 #: The user attribute of the placeholder trial 0.
 PLACEHOLDER = "placeholder"
+#: The user attribute of the enqueued trial of the packaged configuration (``--search-space trace``).
+PACKAGED = "sb3_t4_packaged"
 
 
 def _param(text: str) -> tuple[str, str]:
@@ -72,6 +88,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-evaluations", type=int, help="the zoo's --n-evaluations (per trial)")
     parser.add_argument("--eval-episodes", type=int, help="the zoo's --eval-episodes (per evaluation)")
     parser.add_argument("--params", nargs="+", type=_param, default=[], help="-params KEY:VALUE for every trial")
+    parser.add_argument(
+        "--search-space",
+        default="full",
+        choices=["full", "trace"],
+        help="full: the zoo's backbone sampler plus the trace parameters; trace: the trace parameters only (SB3's "
+        "n_steps for the zoo's sac, td3, tqc), the YAML's backbone kept, the packaged configuration enqueued first",
+    )
     parser.add_argument("--progress-interval", type=float, default=15.0, help="seconds between progress lines")
     add_backend_arguments(parser)
 
@@ -123,9 +146,14 @@ def create_study(storage: str, study_name: str) -> Any:
     return study
 
 
-def worker_arguments(args: argparse.Namespace, storage: str, study_name: str, seed: int) -> list[str]:
-    """The arguments after ``python`` of one worker: the zoo's ``-optimize`` on the shared study, one thread."""
+def worker_arguments(
+    args: argparse.Namespace, storage: str, study_name: str, seed: int, conf: Path | None = None
+) -> list[str]:
+    """The arguments after ``python`` of one worker: the zoo's ``-optimize`` on the shared study, one thread (``-conf``
+    ``conf`` when given)."""
     arguments = ["-m", "rl_zoo3.train", "--algo", args.algo, "--env", args.env, "-optimize", "-n", str(args.steps)]
+    if conf is not None:
+        arguments += ["-conf", str(conf)]
     arguments += ["--n-trials", str(args.n_trials), "--storage", storage, "--study-name", study_name, "--seed", str(seed)]
     arguments += ["-f", ".", "--no-optim-plots", "--num-threads", "1", "--n-jobs", "1"]
     arguments += ["--sampler", args.sampler, "--pruner", args.pruner]
@@ -155,13 +183,22 @@ def _render(value: Any) -> str:
 
 
 def retrain_command(
-    algo: str, env: str, storage: str, study_name: str, trial: Any, params: list[tuple[str, str]] = ()
+    algo: str,
+    env: str,
+    storage: str,
+    study_name: str,
+    trial: Any,
+    params: Sequence[tuple[str, str]] = (),
+    conf: Path | None = None,
 ) -> list[str]:
     """
     The zoo command that retrains ``trial`` (its own budget from the YAML; add ``-n`` for another): ``--trial-id`` for a
-    trial number the zoo accepts (1 and up), the trial's converted hyperparameters as ``-params`` for trial 0.
+    trial number the zoo accepts (1 and up), the trial's converted hyperparameters as ``-params`` for trial 0; ``-conf
+    conf`` when the study's workers read one (a zoo baseline).
     """
     command = ["python", "-m", "rl_zoo3.train", "--algo", algo, "--env", env]
+    if conf is not None:
+        command += ["-conf", str(conf)]
     extra = [f"{key}:{value}" for key, value in params]
     if trial.number > 0:
         command += ["--storage", storage, "--study-name", study_name, "--trial-id", str(trial.number)]
@@ -182,7 +219,9 @@ def retrain_command(
 
 
 class _LocalWorkers:
-    def __init__(self, runs: list[tuple[list[str], Path]]):
+    """The workers as child processes of the driver, which die with it (a driver killed takes its workers along)."""
+
+    def __init__(self, runs: list[tuple[list[str], Path]], extra_env: dict[str, str]):
         self.processes = []
         for arguments, folder in runs:
             folder.mkdir(parents=True, exist_ok=True)
@@ -190,9 +229,15 @@ class _LocalWorkers:
             command = [sys.executable, *arguments]
             log.write("$ " + " ".join(command) + "\n")
             log.flush()
-            env = single_thread_env()
+            env = single_thread_env(**extra_env)
             process = subprocess.Popen(
-                command, cwd=folder, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+                command,
+                cwd=folder,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                preexec_fn=parent_death_kill(),
             )
             log.close()
             self.processes.append(process)
@@ -214,13 +259,19 @@ class _LocalWorkers:
 
 
 class _RayWorkers:
-    def __init__(self, runs: list[tuple[list[str], Path]], args: argparse.Namespace, say: Callable[[str], None]):
+    def __init__(
+        self,
+        runs: list[tuple[list[str], Path]],
+        args: argparse.Namespace,
+        say: Callable[[str], None],
+        extra_env: dict[str, str],
+    ):
         cpus = args.cpus_per_run or 1
         self.owns = connect_ray(args.address, len(runs) * cpus, say)
         import ray
 
         task = ray.remote(run_command).options(num_cpus=cpus, max_retries=2 if args.retries is None else args.retries)
-        self.refs = [task.remote(arguments, str(folder), {}) for arguments, folder in runs]
+        self.refs = [task.remote(arguments, str(folder), extra_env) for arguments, folder in runs]
         self.codes: dict[int, int] = {}
 
     def poll(self) -> list[int | None]:
@@ -261,6 +312,7 @@ class _SlurmWorkers:
         log_dir: Path,
         name: str,
         say: Callable[[str], None],
+        extra_env: dict[str, str],
     ):
         if args.slurm_time is None:
             raise BackendError("tune --backend slurm needs --slurm-time: a worker runs --n-trials trials of --steps steps")
@@ -270,7 +322,7 @@ class _SlurmWorkers:
         self.backend = backend
         backend.executor.update_parameters(**backend.parameters(name, parse_slurm_time(args.slurm_time)))
         with backend.executor.batch():
-            self.jobs = [backend.executor.submit(run_command, arguments, str(folder), {}) for arguments, folder in runs]
+            self.jobs = [backend.executor.submit(run_command, arguments, str(folder), extra_env) for arguments, folder in runs]
         say(f"submitted {len(self.jobs)} array task(s) as job {self.jobs[0].job_id.split('_')[0]}")
 
     def poll(self) -> list[int | None]:
@@ -307,7 +359,48 @@ def _counts(study: Any) -> dict[str, int]:
 
 def _format_counts(counts: dict[str, int]) -> str:
     names = ("COMPLETE", "PRUNED", "RUNNING", "FAIL")
-    return ", ".join(f"{counts.get(name, 0)} {name.lower()}" for name in names)
+    text = ", ".join(f"{counts.get(name, 0)} {name.lower()}" for name in names)
+    return text + (f", {counts['WAITING']} waiting" if counts.get("WAITING") else "")
+
+
+def _fail_dead_trials(study: Any, say: Callable[[str], None]) -> int:
+    """Mark FAIL the running trials whose workers are dead (a line each); best effort, as the progress lines."""
+    from sb3_t4.zoo.trials import fail_dead_trials
+
+    try:
+        failed = fail_dead_trials(study)
+    except Exception as error:
+        say(f"could not check the running trials now ({type(error).__name__}: {error})")
+        return 0
+    for number, reason in failed:
+        say(f"trial {number} was RUNNING but {reason}: marked FAIL, its parameters enqueued again")
+    return len(failed)
+
+
+def enqueue_packaged(study: Any, algo: str, env: str, say: Callable[[str], None]) -> None:
+    """Enqueue the packaged configuration of ``algo`` on ``env`` (trace search space) unless the study has it already."""
+    from sb3_t4.zoo.samplers import packaged_trace_params
+
+    if any(PACKAGED in trial.user_attrs for trial in study.get_trials(deepcopy=False)):
+        return
+    params = packaged_trace_params(algo, env)
+    study.enqueue_trial(params, user_attrs={PACKAGED: True})
+    say("enqueued the packaged configuration first: " + ", ".join(f"{key}={value!r}" for key, value in params.items()))
+
+
+def write_baseline_config(algo: str, env: str, folder: Path) -> Path:
+    """The YAML a zoo baseline's workers read (``-conf``): sb3_t4's ``<algo>_t4.yml`` entry without the trace keys."""
+    import yaml
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "baseline.yml"
+    content = (
+        f"# {algo} on {env}: the {algo}_t4.yml entry of sb3_t4 without its trace keys, so that the baseline shares every\n"
+        "# other hyperparameter with the multi-step algorithms\n" + yaml.safe_dump(baseline_config(algo, env), sort_keys=False)
+    )
+    if not path.is_file() or path.read_text() != content:
+        path.write_text(content)
+    return path
 
 
 def _progress_counts(study: Any) -> str:
@@ -336,20 +429,30 @@ def tune(args: argparse.Namespace, stream: Any = None) -> int:
     study_name = args.study_name or f"{args.algo}-{args.env}"
     log_dir = Path(args.log_dir).resolve() / study_name
     storage = _absolute_storage(args.storage or str(log_dir / "study.log"))
+    search_space = getattr(args, "search_space", "full")
+    extra_env = {"SB3_T4_SEARCH_SPACE": search_space}
+    conf = write_baseline_config(args.algo, args.env, log_dir) if is_zoo_baseline(args.algo) else None
     study = create_study(storage, study_name)
+    _fail_dead_trials(study, say)
+    if search_space == "trace":
+        try:
+            enqueue_packaged(study, args.algo, args.env, say)
+        except ValueError as error:
+            raise BackendError(str(error)) from None
     seeds = [args.seed + index for index in range(args.workers)]
-    runs = [(worker_arguments(args, storage, study_name, seed), log_dir / f"worker_{i}") for i, seed in enumerate(seeds)]
+    runs = [(worker_arguments(args, storage, study_name, seed, conf), log_dir / f"worker_{i}") for i, seed in enumerate(seeds)]
     say(
         f"study {study_name} in {storage}: {_format_counts(_counts(study))} before; {args.workers} worker(s) x "
-        f"{args.n_trials} trial(s) of {args.steps} steps on the {args.backend} backend, seeds {seeds[0]}..{seeds[-1]}"
+        f"{args.n_trials} trial(s) of {args.steps} steps on the {args.backend} backend, seeds {seeds[0]}..{seeds[-1]}, "
+        f"{search_space} search space"
     )
     start, last = time.time(), 0.0
     if args.backend == "ray":
-        workers: Any = _RayWorkers(runs, args, say)
+        workers: Any = _RayWorkers(runs, args, say, extra_env)
     elif args.backend == "slurm":
-        workers = _SlurmWorkers(runs, args, log_dir, f"sb3_t4_tune_{study_name}", say)
+        workers = _SlurmWorkers(runs, args, log_dir, f"sb3_t4_tune_{study_name}", say, extra_env)
     else:
-        workers = _LocalWorkers(runs)
+        workers = _LocalWorkers(runs, extra_env)
     try:
         while True:
             codes = workers.poll()
@@ -357,6 +460,7 @@ def tune(args: argparse.Namespace, stream: Any = None) -> int:
             finished = all(code is not None for code in codes)
             if finished or now - last >= args.progress_interval:
                 last = now
+                _fail_dead_trials(study, say)
                 running = sum(code is None for code in codes)
                 say(
                     f"workers {len(codes) - running}/{len(codes)} done, trials: {_progress_counts(study)}, "
@@ -375,6 +479,8 @@ def tune(args: argparse.Namespace, stream: Any = None) -> int:
     for index in failed:
         say(f"worker {index} FAILED (exit {codes[index]}, see {runs[index][1] / 'train.log'})")
     study = require_optuna().load_study(storage=open_storage(storage), study_name=study_name)
+    _fail_dead_trials(study, say)  # a worker that ended without finishing its trial (killed by its engine)
+    say(f"study {study_name} now: {_format_counts(_counts(study))}")
     try:
         best = study.best_trial
     except ValueError:
@@ -383,7 +489,7 @@ def tune(args: argparse.Namespace, stream: Any = None) -> int:
     say(f"best trial {best.number}: value {best.value}")
     for key, value in best.params.items():
         say(f"    {key}: {value}")
-    command = retrain_command(args.algo, args.env, storage, study_name, best, list(args.params))
+    command = retrain_command(args.algo, args.env, storage, study_name, best, list(args.params), conf)
     say("retrain it: " + " ".join(shlex.quote(part) for part in command))
     return 1 if failed else 0
 

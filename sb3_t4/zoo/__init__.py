@@ -13,6 +13,10 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
   (:mod:`sb3_t4.zoo.samplers`);
 - ``rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER``: the zoo's off-policy converter, so that
   ``--trial-id`` re-runs a trial (the trace parameters are stored under their own names);
+- the zoo's own ``sac``, ``td3`` and ``tqc`` samplers and converters, unchanged except in the trace-only search space
+  (``SB3_T4_SEARCH_SPACE=trace``), where they tune SB3's ``n_steps`` alone (:mod:`sb3_t4.zoo.samplers`);
+- every sampler above tags its trial with its worker and keeps a heartbeat on it while it runs, so that a tuning
+  driver can tell the trials of dead workers (:mod:`sb3_t4.zoo.trials`);
 - ``rl_zoo3.exp_manager.ExperimentManager``: without ``-conf``, these algorithms read the YAML
   shipped with sb3_t4 (``hyperparams/<algo>.yml``) instead of ``rl_zoo3/hyperparams/<algo>.yml``;
   and ``noise_type: null`` (a TD3 trial without action noise) means "no noise" instead of being
@@ -47,7 +51,18 @@ from sb3_t4.zoo.algorithms import (
 )
 from sb3_t4.zoo.inference import patch_get_model_path
 from sb3_t4.zoo.parallel import patch_parallel_train_callback
-from sb3_t4.zoo.samplers import CAP_LENGTH_RANGE, LAMBDA_RANGE, convert_params, named, sample_params, sample_trace_params
+from sb3_t4.zoo.samplers import (
+    CAP_LENGTH_RANGE,
+    LAMBDA_RANGE,
+    N_STEPS_BACKBONES,
+    convert_params,
+    n_steps_converter,
+    n_steps_sampler,
+    named,
+    sample_params,
+    sample_trace_params,
+)
+from sb3_t4.zoo.trials import with_heartbeat
 
 __all__ = [
     "BACKBONES",
@@ -78,6 +93,8 @@ def __getattr__(name: str) -> Any:
 # ---------------------------------------------------------------------------------- registration
 
 _PATCHED = "_sb3_t4_zoo_patch"
+#: The zoo's own samplers and converters, as they were before the first :func:`register`.
+_ZOO_OWN: dict[tuple[str, str], Any] = {}
 
 
 def _patch_experiment_manager(manager: type) -> None:
@@ -127,8 +144,17 @@ def register() -> None:
 
     for algo, zoo_algo in ZOO_ALGOS.items():
         utils.ALGOS[algo] = zoo_algo.cls
-        hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = named(sample_params, algo, "sample")
+        hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = with_heartbeat(named(sample_params, algo, "sample"))
         hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = named(convert_params, algo, "convert")
+    for algo in BACKBONES:  # the zoo's own one-step algorithms
+        if algo not in hyperparams_opt.HYPERPARAMS_SAMPLER:
+            continue
+        sampler = _ZOO_OWN.setdefault(("sampler", algo), hyperparams_opt.HYPERPARAMS_SAMPLER[algo])
+        converter = _ZOO_OWN.setdefault(("converter", algo), hyperparams_opt.HYPERPARAMS_CONVERTER[algo])
+        if algo in N_STEPS_BACKBONES:
+            sampler, converter = n_steps_sampler(sampler), n_steps_converter(converter)
+        hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = with_heartbeat(sampler)
+        hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = converter
     _patch_experiment_manager(exp_manager.ExperimentManager)
     patch_get_model_path(utils)
     patch_parallel_train_callback(callbacks.ParallelTrainCallback)
