@@ -909,7 +909,7 @@ def test_tune_driver_outlives_a_study_storage_that_does_not_answer_for_a_while(t
     worker_log = tmp_path / "tune" / "sac_t4-Pendulum-v1" / "worker_0" / "train.log"
 
     def flaky(self, *args, **kwargs):  # the driver's own reads only: the worker is another process
-        if worker_log.exists() and len(failed) < 2:  # the first two once the worker has started
+        if worker_log.exists() and len(failed) < 4:  # the first four once the worker has started: two progress lines
             failed.append(None)
             raise OSError("the storage is away")
         return real(self, *args, **kwargs)
@@ -920,7 +920,9 @@ def test_tune_driver_outlives_a_study_storage_that_does_not_answer_for_a_while(t
     args += ["--params", "learning_starts:150", "--log-dir", "tune", "--progress-interval", "0.5"]
     assert main(args) == 0
     output = capsys.readouterr().out
+    # each line first checks the running trials for dead workers, then counts: both reads fail, neither stops the driver
     assert output.count("trials: unknown now (OSError reading the study)") == 2, output
+    assert output.count("could not check the running trials now (OSError: the storage is away)") == 2, output
     assert "workers 1/1 done, trials: 1 complete" in output and "best trial 1: value" in output
 
 
