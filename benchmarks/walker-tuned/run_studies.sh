@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# The three Optuna studies of benchmarks/walker-tuned (its README has the protocol), from a non-editable install of
+# one commit, with logs and study storage outside the work tree (ROOT, default /root/t4-tune).
+#
+#   bash benchmarks/walker-tuned/run_studies.sh install COMMIT   # ROOT/src (git archive of COMMIT) and ROOT/venv
+#   bash benchmarks/walker-tuned/run_studies.sh run              # resumable: run it again to continue
+#   bash benchmarks/walker-tuned/run_studies.sh save             # ROOT/studies/*.log -> benchmarks/walker-tuned/studies/
+#   bash benchmarks/walker-tuned/run_studies.sh restore          # the other way, on a new machine before run
+set -euo pipefail
+HERE="$(cd "$(dirname "$0")" && pwd)"
+REPO="$(cd "$HERE/../.." && pwd)"
+ROOT="${T4_TUNE_ROOT:-/root/t4-tune}"
+STUDIES=(sac_t4 sac sac_pql)
+
+study_args() {  # the arguments every study shares, then the ones of study $1
+    echo --env Walker2d-v5 --search-space trace --workers 2 --n-trials 24 --max-total-trials 24 --steps 50000 \
+        --n-evaluations 5 --eval-episodes 5 --sampler tpe --pruner median --n-startup-trials 10 --seed 1 \
+        --storage "$ROOT/studies/$1.log" --study-name "$1-Walker2d-v5" --log-dir "$ROOT/logs" --progress-interval 300
+    if [[ $1 != sac ]]; then echo --params chunk_length:8; fi
+}
+
+case "${1:-}" in
+install)
+    commit="${2:?usage: run_studies.sh install COMMIT}"
+    mkdir -p "$ROOT"
+    rm -rf "$ROOT/src.new"
+    mkdir "$ROOT/src.new"
+    git -C "$REPO" archive --format=tar "$commit" | tar -x -C "$ROOT/src.new"
+    git -C "$REPO" rev-parse "$commit" > "$ROOT/src.new/COMMIT"
+    rm -rf "$ROOT/src" && mv "$ROOT/src.new" "$ROOT/src"
+    [[ -x "$ROOT/venv/bin/python" ]] || python -m venv "$ROOT/venv"
+    "$ROOT/venv/bin/pip" install -q torch==2.13.0
+    "$ROOT/venv/bin/pip" install -q --force-reinstall --no-deps "$ROOT/src"
+    "$ROOT/venv/bin/pip" install -q "$ROOT/src[zoo,mujoco,plots]"
+    echo "installed $(cat "$ROOT/src/COMMIT") in $ROOT/venv"
+    ;;
+run)
+    [[ -x "$ROOT/venv/bin/python" ]] || { echo "no install in $ROOT: run_studies.sh install COMMIT first" >&2; exit 2; }
+    mkdir -p "$ROOT/studies"
+    cd "$ROOT"
+    for study in "${STUDIES[@]}"; do
+        echo "== $(date -u '+%F %T') UTC: $study ($(cat "$ROOT/src/COMMIT"))"
+        # shellcheck disable=SC2046
+        "$ROOT/venv/bin/python" -m sb3_t4.experiments tune --algo "$study" $(study_args "$study")
+    done
+    ;;
+save)
+    mkdir -p "$HERE/studies"
+    cp "$ROOT"/studies/*.log "$HERE/studies/"
+    ls -l "$HERE/studies"
+    ;;
+restore)
+    mkdir -p "$ROOT/studies"
+    for file in "$HERE"/studies/*.log; do
+        target="$ROOT/studies/$(basename "$file")"
+        if [[ -e $target ]] && [[ $(stat -c %s "$target") -ge $(stat -c %s "$file") ]]; then
+            echo "kept $target: it is at least as long as $file"
+        else
+            cp "$file" "$target" && echo "restored $target"
+        fi
+    done
+    ;;
+*)
+    echo "usage: run_studies.sh install COMMIT | run | save | restore" >&2
+    exit 2
+    ;;
+esac
