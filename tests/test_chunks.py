@@ -14,7 +14,9 @@ from stable_baselines3.common.distributions import SquashedDiagGaussianDistribut
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_t4 import DQNMultiStep, QRDQNMultiStep, SACMultiStep, SequenceReplayBuffer, TD3MultiStep, TQCMultiStep
-from sb3_t4.algorithms.rows import SegmentRows
+from sb3_t4.algorithms.rows import SegmentRows, plan_rows, put_rows, take_rows
+from sb3_t4.buffers import DictObs
+from sb3_t4.operators import Traces, make_operator
 
 OPERATORS = ("one_step", "nstep", "pql", "retrace", "t4")
 
@@ -179,6 +181,55 @@ def test_segment_rows_keep_one_row_per_stored_step():
     )
     plain = SegmentRows(mask)
     assert plain.distinct(th.tensor([2, 4]))[1] is None and plain.valid.tolist() == [0, 1, 2, 3, 4]
+
+
+def test_an_index_of_every_row_count_is_gathered_in_its_order_unless_its_producer_says_it_is_every_row():
+    # [B, K] = [2, 3] rows of 2 features; row r = b * 3 + i holds (2r, 2r + 1)
+    x = th.arange(12.0).reshape(2, 3, 2)
+    order = [3, 0, 4, 1, 5, 2]  # all six rows, in another order (as the stored-step order of a chunked batch)
+    expected = [[2.0 * r, 2.0 * r + 1] for r in order]
+    assert take_rows(x, th.tensor(order)).tolist() == expected
+    both = take_rows(DictObs({"a": x, "b": x[..., :1]}), th.tensor(order))
+    assert both["a"].tolist() == expected and both["b"].reshape(-1).tolist() == [2.0 * r for r in order]
+    values = th.tensor([10.0, 11.0, 12.0, 13.0, 14.0, 15.0])
+    placed = put_rows((2, 3), th.tensor(order), values).reshape(-1).tolist()
+    assert placed == [values[order.index(r)].item() for r in range(6)]
+
+    # the producer's word: no gather, no scatter (the flat tensor itself), and a wrong count is refused
+    every = th.arange(6)
+    assert take_rows(x, every, every_row=True).data_ptr() == x.data_ptr()
+    assert put_rows((2, 3), every, values, every_row=True).reshape(-1).tolist() == values.tolist()
+    with pytest.raises(ValueError, match="every_row=True"):
+        take_rows(x, th.arange(5), every_row=True)
+    with pytest.raises(ValueError, match="every_row=True"):
+        put_rows((2, 3), th.arange(5), values[:5], every_row=True)
+
+    # a_{i+1} beside row i when every row is valid: a shifted index of B * K entries
+    full = th.ones(2, 3, dtype=th.bool)
+    rows = SegmentRows(full)
+    assert rows.valid_every_row
+    # rows 1, 2, 3, 4, 5, then 5 again: the last row (K - 1) has no successor and reads a clamped one, never used
+    assert rows.successors(x)[:, 0].tolist() == [2.0, 4.0, 6.0, 8.0, 10.0, 10.0]
+    cut = full.clone()
+    cut[1, 2] = False
+    assert not SegmentRows(cut).valid_every_row
+    # chunks: valid follows the stored steps (here against the row order), so it is never every row, even when full
+    chunked = SegmentRows(th.ones(2, 1, dtype=th.bool), th.tensor([[7], [2]]))
+    assert chunked.valid.tolist() == [1, 0] and not chunked.valid_every_row
+
+
+def test_plan_rows_says_every_row_only_when_its_bootstrap_rows_are_every_row_in_order():
+    def plan(name, coefs):
+        return plan_rows(make_operator(name, 0.9, 0.7), Traces(th.tensor(coefs)))
+
+    one = plan("one_step", [[0.0], [0.0], [0.0]])  # K = 1: rows b * 1 + 0
+    assert one.v_every_row and one.v_index.tolist() == [0, 1, 2]
+    full = plan("pql", [[0.0, 0.7, 0.7], [0.0, 0.7, 0.7]])
+    assert full.v_every_row and full.v_index.tolist() == list(range(6))
+    short = plan("pql", [[0.0, 0.7, 0.7], [0.0, 0.7, 0.0]])
+    assert not short.v_every_row and short.v_index.tolist() == [0, 1, 2, 3, 4]
+    last = plan("nstep", [[0.0, 1.0, 1.0], [0.0, 1.0, 1.0]])  # one bootstrap row per segment
+    assert not last.v_every_row and last.v_index.tolist() == [2, 5]
 
 
 # ---------------------------------------------------------------------------------- the targets

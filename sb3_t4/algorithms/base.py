@@ -332,7 +332,7 @@ class MultiStepMixin(_Host):
         if op.closed_form:
             return op.complete(traces, data.rewards, data.terminations, data.mask, lengths=plan.lengths, last_values=values)
         shape = batch.rows.shape
-        next_values = put_rows(shape, plan.v_index, values)
+        next_values = put_rows(shape, plan.v_index, values, every_row=plan.v_every_row)
         q_taken = None if plan.q_index is None or q_values is None else put_rows(shape, plan.q_index, q_values)
         return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, plan.lengths)
 

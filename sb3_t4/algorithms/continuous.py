@@ -16,6 +16,7 @@ from stable_baselines3.common.preprocessing import get_action_dim
 
 from sb3_t4.algorithms.base import MultiStepMixin
 from sb3_t4.algorithms.rows import TargetBatch, TargetPlan, take_rows
+from sb3_t4.buffers import Observations
 from sb3_t4.densities import is_gaussian_noise, noise_gaussian, uniform_log_prob, uniform_plus_noise_log_prob
 from sb3_t4.operators import TraceOperator, operator_class
 
@@ -97,10 +98,14 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         """
 
     @abstractmethod
-    def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+    def _bootstrap_actions(
+        self, batch: TargetBatch, v_index: th.Tensor, next_observations: Observations
+    ) -> tuple[th.Tensor, th.Tensor | None]:
         """
         The actions ``a~`` at ``s_{i+1}`` of the bootstrap rows ``v_index`` ``[n_v, d]`` that ``V`` evaluates the
         target critic at, and what ``V`` adds to ``min_k Qbar_k(s_{i+1}, a~)`` (``[n_v]``; ``None`` for nothing).
+
+        :param next_observations: ``s_{i+1}`` of those rows, in their order (``[n_v, *obs]``, or a dict of them)
         """
 
     def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
@@ -112,8 +117,10 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         data, rows = batch.data, batch.rows
         # once per stored step where the segments share steps (chunks; without them, every row as it is)
         v_rows, v_back = rows.distinct(plan.v_index)
-        next_actions, extra = self._bootstrap_actions(batch, v_rows)
-        observations, actions = take_rows(data.next_observations, v_rows), next_actions
+        # (v_back is None: the rows are v_index itself, in its order, so the plan's guarantee holds for them)
+        observations = take_rows(data.next_observations, v_rows, every_row=plan.v_every_row and v_back is None)
+        next_actions, extra = self._bootstrap_actions(batch, v_rows, observations)
+        actions = next_actions
         q_back = None
         if plan.q_index is not None:  # (th.cat also joins DictObs, key by key)
             q_rows, q_back = rows.distinct(plan.q_index)

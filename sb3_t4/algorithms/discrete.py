@@ -101,7 +101,8 @@ class DiscreteMultiStepMixin(MultiStepMixin):
         rows; its values and greedy actions are kept for :meth:`_target_values`.
         """
         data, rows = batch.data, batch.rows
-        values = self._target_values_at(take_rows(data.next_observations, rows.valid))  # [n_valid, N, A]
+        observations = take_rows(data.next_observations, rows.valid, every_row=rows.valid_every_row)
+        values = self._target_values_at(observations)  # [n_valid, N, A]
         greedy = values.mean(dim=1).argmax(dim=1)  # [n_valid]
         successor = rows.successors(data.actions).reshape(-1).long()  # a_{i+1} beside s_{i+1}
         return TargetPolicy(th.where(successor == greedy, 0.0, -math.inf), (values, greedy))
@@ -117,7 +118,9 @@ class DiscreteMultiStepMixin(MultiStepMixin):
             batch.policy = self._target_policy(batch)
         if batch.policy is None:
             v_rows, v_back = rows.distinct(plan.v_index)  # once per stored step where segments share steps (chunks)
-            values = self._target_values_at(take_rows(data.next_observations, v_rows))
+            # (v_back is None: the rows are v_index itself, in its order, so the plan's guarantee holds for them)
+            observations = take_rows(data.next_observations, v_rows, every_row=plan.v_every_row and v_back is None)
+            values = self._target_values_at(observations)
             bootstrap = _gather_actions(values, values.mean(dim=1).argmax(dim=1))
             return (bootstrap if v_back is None else bootstrap[v_back]), None
         values, greedy = batch.policy.state

@@ -11,6 +11,11 @@ those lists; the backbones evaluate on them.
 Segments sampled in chunks (sequence sampling) share stored steps: there, :class:`SegmentRows` keeps one row per
 distinct stored step (its :attr:`~SegmentRows.valid`), and :meth:`SegmentRows.distinct` reduces any list of rows to
 one per stored step, so that every network input is evaluated once per stored step and gathered back to each row.
+
+A list of rows is gathered (and scattered back) in its own order. The gather is skipped only where the producer of the
+list knows it to be every row of the batch in order (``every_row``: :attr:`SegmentRows.valid_every_row`,
+:attr:`TargetPlan.v_every_row`), never because it has ``B * K`` entries: the rows of :meth:`SegmentRows.distinct` follow
+the stored steps, and those of :meth:`SegmentRows.successors` are shifted by one.
 """
 
 from __future__ import annotations
@@ -41,24 +46,47 @@ def flat_rows(rows: th.Tensor) -> th.Tensor:
     return rows.reshape(-1).nonzero().squeeze(1)
 
 
-def take_rows(x: Observations, index: th.Tensor) -> Observations:
-    """The entries ``index`` (flat, :func:`flat_rows`) of a ``[B, K, *extra]`` tensor (or dict of them): ``[n, *extra]``."""
+def take_rows(x: Observations, index: th.Tensor, every_row: bool = False) -> Observations:
+    """
+    The entries ``index`` (flat, :func:`flat_rows`) of a ``[B, K, *extra]`` tensor (or dict of them), in the order of
+    ``index``: ``[n, *extra]``.
+
+    :param every_row: ``True`` only where the producer of ``index`` guarantees that it is exactly ``arange(B * K)``,
+        every row in order (:attr:`SegmentRows.valid_every_row`, :attr:`TargetPlan.v_every_row`): the flat tensor is
+        then returned without a gather. A count of ``B * K`` entries alone proves nothing (the rows of
+        :meth:`SegmentRows.distinct` come in the order of their stored steps, those of :meth:`SegmentRows.successors`
+        shifted by one), so without the guarantee ``index`` is always gathered.
+    """
     if isinstance(x, DictObs):
-        return DictObs({key: take_rows(value, index) for key, value in x.items()})
+        return DictObs({key: take_rows(value, index, every_row) for key, value in x.items()})
     flat = x.reshape(-1, *x.shape[2:])
-    if index.numel() == flat.shape[0]:  # every row (the indices of flat_rows are sorted and distinct)
+    if every_row:
+        _check_every_row(index, flat.shape[0])
         return flat
     return flat.index_select(0, index)
 
 
-def put_rows(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
-    """``[B, K, *extra]`` holding ``values`` (``[n, *extra]``) at the flat indices ``index`` and NaN elsewhere."""
+def put_rows(shape: tuple[int, int], index: th.Tensor, values: th.Tensor, every_row: bool = False) -> th.Tensor:
+    """
+    ``[B, K, *extra]`` holding ``values`` (``[n, *extra]``, in the order of ``index``) at the flat indices ``index`` and
+    NaN elsewhere.
+
+    :param every_row: as for :func:`take_rows`: ``index`` is guaranteed by its producer to be ``arange(B * K)``, and
+        ``values`` is reshaped without a scatter
+    """
     batch, k = shape
-    if index.numel() == batch * k:  # every row, in order
+    if every_row:
+        _check_every_row(index, batch * k)
         return values.reshape(batch, k, *values.shape[1:])
     out = th.full((batch * k, *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
     out.index_copy_(0, index, values)
     return out.reshape(batch, k, *values.shape[1:])
+
+
+def _check_every_row(index: th.Tensor, n_rows: int) -> None:
+    # The producer's guarantee is about the order, which only a device sync could check; its count is checked here
+    if index.numel() != n_rows:
+        raise ValueError(f"every_row=True for an index of {index.numel()} entries, but the batch has {n_rows} rows")
 
 
 def put_successors(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) -> th.Tensor:
@@ -92,8 +120,13 @@ class SegmentRows:
         self.steps = None if steps is None else steps.reshape(-1)
         #: ``[n_valid]`` every valid row ``i < L``, flat
         self.all_valid = flat_rows(mask)
-        #: ``[n]`` the rows the per-row values are computed on: every valid row, or one per distinct stored transition
+        #: ``[n]`` the rows the per-row values are computed on: every valid row (in row order), or one per distinct
+        #: stored transition (in the order of the stored transitions, not of the rows)
         self.valid = self.all_valid
+        #: whether :attr:`valid` is exactly ``arange(B * K)``, every row in order (no chunks, no segment cut short): the
+        #: guarantee :func:`take_rows` needs to skip its gather. ``flat_rows`` is sorted and distinct, so without
+        #: chunks a full count is that; with chunks :attr:`valid` follows the stored steps and is always gathered.
+        self.valid_every_row = self.steps is None and self.all_valid.numel() == mask.numel()
         self._positions: th.Tensor | None = None
         self._expand: th.Tensor | None = None  # position in valid of each all_valid row, when they differ
         if self.steps is not None:
@@ -120,9 +153,10 @@ class SegmentRows:
 
     def distinct(self, index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         """
-        ``index`` (valid flat rows) reduced to one row per stored transition, and where each of ``index`` finds its
-        own in that list (``values[inverse]`` puts values computed on the reduced rows back in the order of
-        ``index``). Without chunks: ``index`` itself and ``None``.
+        ``index`` (valid flat rows) reduced to one row per stored transition, in the order of the stored transitions
+        (not of ``index``), and where each of ``index`` finds its own in that list (``values[inverse]`` puts values
+        computed on the reduced rows back in the order of ``index``). Without chunks: ``index`` itself and ``None``
+        (``inverse`` is ``None`` exactly when the rows are ``index``, in its order).
         """
         if self.steps is None or index.numel() == 0:
             return index, None
@@ -135,7 +169,8 @@ class SegmentRows:
 
     def successors(self, x: th.Tensor) -> th.Tensor:
         """``x[b, i + 1]`` beside each row ``i`` of :attr:`valid` (``a_{i+1}`` beside ``s_{i+1}``), ``[n, *extra]``."""
-        return take_rows(x, (self.valid + 1).clamp(max=self.mask.numel() - 1))  # (row K - 1: dropped by to_steps)
+        # a shifted index, gathered even when it has B * K entries (row K - 1 reads the next segment: dropped by to_steps)
+        return take_rows(x, (self.valid + 1).clamp(max=self.mask.numel() - 1))
 
     def to_steps(self, values: th.Tensor) -> th.Tensor:
         """Values about ``s_{i+1}`` on :attr:`valid`, ``[n, *extra]``, as a step-indexed ``[B, K, *extra]``."""
@@ -168,6 +203,7 @@ class TargetPlan(NamedTuple):
     lengths: th.Tensor  # [B] int64, the effective lengths E
     v_index: th.Tensor  # [n_v] the bootstrap rows i (V(s_{i+1}) is read), flat
     q_index: th.Tensor | None  # [n_q] the steps j (Qbar(s_j, a_j) is read), flat; None when q_taken is not read
+    v_every_row: bool = False  # v_index is exactly arange(B * K), every row in order (take_rows, put_rows)
 
 
 def plan_rows(operator: TraceOperator, traces: Traces) -> TargetPlan:
@@ -181,12 +217,15 @@ def plan_rows(operator: TraceOperator, traces: Traces) -> TargetPlan:
     if k == 1:  # one-transition segments (one_step): E = 1, one bootstrap row, no step row
         lengths = th.ones(batch, dtype=th.long, device=coefs.device)
         no_rows = th.zeros(0, dtype=th.long, device=coefs.device)
-        return TargetPlan(traces, lengths, th.arange(batch, device=coefs.device), no_rows if reads_q else None)
+        v_index = th.arange(batch, device=coefs.device)  # b * 1 + 0: every row, in order
+        return TargetPlan(traces, lengths, v_index, no_rows if reads_q else None, v_every_row=True)
     lengths = effective_lengths(coefs)  # [B]
     index = th.arange(k, device=coefs.device)[None, :]  # [1, K]
+    every_row = False
     if operator.bootstrap_all:
         v_index = flat_rows(index < lengths[:, None])
+        every_row = v_index.numel() == batch * k  # (flat_rows is sorted and distinct: all B * K of them is arange)
     else:
-        v_index = th.arange(batch, device=coefs.device) * k + (lengths - 1)
+        v_index = th.arange(batch, device=coefs.device) * k + (lengths - 1)  # B < B * K entries (K > 1 here)
     q_index = flat_rows((index >= 1) & (index < lengths[:, None])) if reads_q else None
-    return TargetPlan(traces, lengths, v_index, q_index)
+    return TargetPlan(traces, lengths, v_index, q_index, v_every_row=every_row)

@@ -14,6 +14,7 @@ from torch.nn import functional as F
 
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
 from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
+from sb3_t4.buffers import Observations
 from sb3_t4.densities import squashed_gaussian_log_prob_np
 from sb3_t4.operators import TraceOperator, operator_class
 
@@ -70,11 +71,14 @@ class SoftActorMixin(ContinuousMultiStepMixin):
         distribution is kept, so that the bootstrap samples ``a~`` of :meth:`_bootstrap_actions` come from it.
         """
         data, rows = batch.data, batch.rows
-        mean, log_std, _ = self.actor.get_action_dist_params(take_rows(data.next_observations, rows.valid))
+        observations = take_rows(data.next_observations, rows.valid, every_row=rows.valid_every_row)
+        mean, log_std, _ = self.actor.get_action_dist_params(observations)
         dist = self.actor.action_dist.proba_distribution(mean, log_std)
         return TargetPolicy(dist.log_prob(rows.successors(data.actions)), dist)
 
-    def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+    def _bootstrap_actions(
+        self, batch: TargetBatch, v_index: th.Tensor, next_observations: Observations
+    ) -> tuple[th.Tensor, th.Tensor | None]:
         """
         ``a~ ~ pi(. | s_{i+1})`` of the current actor and ``- alpha log pi(a~ | s_{i+1})``: the soft value of SB3's SAC
         target, ``V(s) = min_k Qbar_k(s, a~) - alpha log pi(a~ | s)`` (TQC's: its truncated atoms at ``(s, a~)``, minus
@@ -82,8 +86,7 @@ class SoftActorMixin(ContinuousMultiStepMixin):
         at the bootstrap rows), from an actor pass at the bootstrap rows otherwise (with gSDE, its latent features).
         """
         if batch.policy is None:
-            observations = take_rows(batch.data.next_observations, v_index)
-            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(observations)
+            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(next_observations)
             next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
         else:
             dist = batch.policy.state

@@ -14,6 +14,7 @@ from torch.nn import functional as F
 
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
 from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
+from sb3_t4.buffers import Observations
 from sb3_t4.densities import clipped_gaussian_log_prob, clipped_gaussian_log_prob_np
 from sb3_t4.operators import TraceOperator, operator_class
 
@@ -98,14 +99,17 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         action, from one target-actor pass over the valid rows; the means are kept for :meth:`_bootstrap_actions`.
         """
         data, rows = batch.data, batch.rows
-        means = self.actor_target(take_rows(data.next_observations, rows.valid))  # [n_valid, d]
+        observations = take_rows(data.next_observations, rows.valid, every_row=rows.valid_every_row)
+        means = self.actor_target(observations)  # [n_valid, d]
         log_pi = clipped_gaussian_log_prob(rows.successors(data.actions), means, self.target_policy_noise)
         return TargetPolicy(log_pi, means)
 
-    def _bootstrap_actions(self, batch: TargetBatch, v_index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+    def _bootstrap_actions(
+        self, batch: TargetBatch, v_index: th.Tensor, next_observations: Observations
+    ) -> tuple[th.Tensor, th.Tensor | None]:
         """SB3's TD3 target actions ``clip(mubar(s_{i+1}) + clip(eps, -c, c), -1, 1)``, ``eps ~ N(0, sigma^2)``."""
         if batch.policy is None:
-            means = self.actor_target(take_rows(batch.data.next_observations, v_index))
+            means = self.actor_target(next_observations)
         else:
             means = batch.policy.state[batch.rows.position(v_index)]
         smoothing = th.empty_like(means).normal_(0, self.target_policy_noise)
