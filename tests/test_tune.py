@@ -339,3 +339,37 @@ def test_two_drivers_on_one_study_leave_each_others_live_trials_alone(tmp_path):
     assert first.returncode == 0 and second.returncode == 0, output + second.stdout + second.stderr
     assert "marked FAIL" not in output + second.stdout
     assert states(load(storage, "s")) == {"COMPLETE": 2}
+
+
+@pytest.mark.parametrize("backend", ["slurm", pytest.param("ray", marks=pytest.mark.slow)])
+def test_a_resumed_study_on_a_cluster_backend_fails_the_dead_trial_first_and_reruns_it(tmp_path, backend):
+    """A study holding a RUNNING trial of a dead worker (as a stopped cluster study leaves it), resumed on Slurm
+    (submitit's local executor, the code path of a cluster without sbatch) or a local Ray instance: the trial is failed
+    before the workers start, its parameters run again on the cluster's workers, which tag their trials, and the summary
+    is the storage's."""
+    from sb3_t4.experiments.tune import create_study
+
+    storage = tmp_path / "study.log"
+    study = create_study(str(storage), "s")
+    study.enqueue_trial({"cap_length": 3, "lambda_": 0.5, "disagreement": "paper"})
+    dead = study.ask()
+    dead.suggest_int("cap_length", *TRACE_CAP_LENGTH_RANGE)
+    dead.suggest_float("lambda_", 0.0, 1.0)
+    dead.suggest_categorical("disagreement", ["paper", "coupling"])
+    dead.set_user_attr(trials.WORKER_ATTR, {**trials.worker_identity(), "pid": dead_pid()})
+    command = tune_args(tmp_path / "tune", "--algo", "sac_t4", "--search-space", "trace", "--n-trials", "2")
+    command += ["--steps", "300", "--storage", str(storage), "--study-name", "s", "--backend", backend]
+    if backend == "slurm":
+        command += ["--slurm-cluster", "local", "--slurm-folder", str(tmp_path / "submitit" / "%j"), "--slurm-time", "0:30:00"]
+    result = subprocess.run([*command, "--params", *TINY], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    lines = result.stdout.splitlines()
+    failed = next(i for i, line in enumerate(lines) if f"trial {dead.number} was RUNNING but its worker" in line)
+    assert failed < next(i for i, line in enumerate(lines) if " before; " in line)
+    after = load(storage, "s")
+    assert states(after) == {"FAIL": 1, "COMPLETE": 2}  # the dead one; its rerun and the packaged one (2 trials asked)
+    rerun = next(trial for trial in after.trials if trial.user_attrs.get(trials.RERUN_ATTR) == dead.number)
+    assert rerun.state == optuna.trial.TrialState.COMPLETE and rerun.params == dead.params
+    assert all(trials.WORKER_ATTR in t.user_attrs for t in after.trials if t.state == optuna.trial.TrialState.COMPLETE)
+    assert any(trial.user_attrs.get("sb3_t4_packaged") for trial in after.trials if trial.state.name == "COMPLETE")
+    assert "now: 2 complete, 0 pruned, 0 running, 1 fail" in result.stdout
