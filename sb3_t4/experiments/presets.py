@@ -364,6 +364,26 @@ WALKER = Preset(
 )
 
 
+#: The paper's Figure 7 (TD3 variants on MuJoCo) on the mission's task, with the walker preset's budget and protocol.
+WALKER_TD3_VARIANTS = ("td3", "td3_n5", "td3_pql", "td3_retrace", "td3_t4")
+
+WALKER_TD3 = Preset(
+    name="walker-td3",
+    description=(
+        "The paper's Figure 7 on the mission's task: Walker2d-v5 with the packaged TD3 MuJoCo hyperparameters "
+        "(Tables 2-3: batch 100, lr 1e-3, learning_starts 10000, Gaussian exploration noise 0.1, target policy noise "
+        "0.2 clipped at 0.5, policy delay 2, K=5, lambda 0.7), the walker preset's budget and protocol (100k env steps, "
+        "5 seeds, evaluation every 5k steps over 10 episodes, checkpoints every 10k steps); one-step TD3, SB3's TD3 "
+        "n_steps=5, TD3-PQL, TD3-Retrace and TD3-T4 (paper proxy); every variant with torch's fused Adam."
+    ),
+    variants=tuple(v for v in _operators("td3") if v.name in WALKER_TD3_VARIANTS),
+    envs=WALKER.envs,
+    seeds=WALKER.seeds,
+    t4=("td3_t4",),
+    baselines=("td3", "td3_n5", "td3_pql", "td3_retrace"),
+)
+
+
 def _build_presets() -> dict[str, Preset]:
     """The presets for the operators registered now (``quick`` and ``paper`` include every registered operator)."""
     quick_variants = _operators("sac")
@@ -430,6 +450,7 @@ def _build_presets() -> dict[str, Preset]:
         "sparse": SPARSE,
         "sparse-catch": SPARSE_CATCH,
         "walker": WALKER,
+        "walker-td3": WALKER_TD3,
         "hopper-chunks": HOPPER_CHUNKS,
         "paper": Preset(
             name="paper",
