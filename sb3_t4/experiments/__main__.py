@@ -94,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     packing.add_argument("--log-dir", default="logs/benchmark", help="root of the run folders (default: logs/benchmark)")
     packing.add_argument("--out", required=True, help="the archive: a .tar, .tar.gz or .tar.xz file (replaced)")
-    unpacking = commands.add_parser("unpack", help="put the runs of a pack archive into a log dir, before run goes on")
+    unpacking = commands.add_parser(
+        "unpack", help="put the runs of an archive (pack's, or a tar of run folders) into a log dir, before run goes on"
+    )
     unpacking.add_argument("archive", type=Path)
     unpacking.add_argument("--log-dir", default="logs/benchmark", help="root of the run folders (default: logs/benchmark)")
 
@@ -169,8 +171,13 @@ def main(argv: list[str] | None = None) -> int:
                 unpacked = archive.unpack(args.archive, args.log_dir)
                 print(
                     f"{args.log_dir}: {len(unpacked['unpacked'])} runs unpacked, {len(unpacked['replaced'])} replaced by "
-                    f"the archive's (further on), {len(unpacked['kept'])} kept (as far or further on here)"
+                    f"the archive's (further on), {len(unpacked['kept'])} kept (as far or further on here), "
+                    f"{len(unpacked['refused'])} not unpacked"
                 )
+                for line in unpacked["refused"]:
+                    print(f"    not unpacked: {line}")
+                if unpacked["refused"]:
+                    return 1
         except (OSError, ValueError, tarfile.TarError) as error:
             print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
             return 2

@@ -16,19 +16,25 @@ What goes in, per run folder (``<preset>/<variant>/<env>/seed_<seed>/``):
 - an unfinished run without a checkpoint is left out (the runner would start it from step 0 anyway).
 
 ``unpack`` writes ``replay_buffer.pkl`` back from the compact form, bit for bit the arrays the run saved, so that the
-zoo's ``-i`` loads it as it loads any checkpoint. A run folder already in the log dir is kept as it is (it is the same
-run, as far or further on) and its copy in the archive is not unpacked.
+zoo's ``-i`` loads it as it loads any checkpoint. Of a run both in the log dir and in the archive, it keeps the copy
+that is further on. It takes a plain tar of run folders too, and changes nothing in the log dir but the run folders
+the archive holds (:func:`unpack`).
 """
 
 from __future__ import annotations
 
 import io
 import json
+import lzma
 import os
 import pickle
+import secrets
 import shutil
 import tarfile
+import tempfile
 import time
+import zipfile
+import zlib
 from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -36,10 +42,11 @@ from typing import Any
 import numpy as np
 
 from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, run_progress
+from sb3_t4.experiments.errors import InputError
+from sb3_t4.experiments.runner import DONE, SPEC, parse_record, run_path
 
 __all__ = ["compact_buffer", "expand_buffer", "pack", "unpack"]
 
-DONE = "done.json"
 BUFFER = "replay_buffer.pkl"
 COMPACT = "replay_buffer.compact.npz"
 _SHELL = "__shell__"
@@ -198,10 +205,14 @@ def pack(log_dir: str | Path, out: str | Path) -> dict[str, list[str]]:
     mode = {".gz": "w:gz", ".xz": "w:xz", ".tar": "w"}.get(out.suffix)
     if mode is None:
         raise ValueError(f"the archive's name must end in .tar, .tar.gz or .tar.xz, got {out.name}")
+    if out.is_dir():
+        raise ValueError(f"the archive {out} is a folder: give the name of the file to write")
     packed: dict[str, list[str]] = {"finished": [], "checkpoint": [], "left_out": []}
-    temporary = out.with_name(out.name + ".tmp")
+    # A file of its own beside the archive (never one that was there), renamed over it once complete.
+    temporary = out.with_name(f".{out.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+    temporary.touch(exist_ok=False)
     try:
-        with tarfile.open(temporary, mode) as tar:
+        with tarfile.open(temporary, mode, dereference=True) as tar:  # a link is stored as what it points to
             for folder, state in _run_folders(log_dir):
                 name = folder.relative_to(log_dir).as_posix()
                 if state == "unfinished":
@@ -229,11 +240,11 @@ def pack(log_dir: str | Path, out: str | Path) -> dict[str, list[str]]:
                         )
                     _add_bytes(tar, f"{name}/{CHECKPOINT}/{LATEST}", json.dumps(checkpoint, indent=1).encode())
                 packed[state].append(name)
+        os.replace(temporary, out)
     except BaseException:
         # A checkpoint replaced while it was read (the run goes on beside pack), an interruption: no half archive.
         temporary.unlink(missing_ok=True)
         raise
-    os.replace(temporary, out)
     return packed
 
 
@@ -256,82 +267,279 @@ def _add_bytes(tar: tarfile.TarFile, name: str, content: bytes) -> None:
     tar.addfile(info, io.BytesIO(content))
 
 
-def _safe(member: tarfile.TarInfo) -> bool:
-    path = PurePosixPath(member.name)
-    return (member.isfile() or member.isdir()) and not path.is_absolute() and ".." not in path.parts
-
-
 def _progress(folder: Path) -> float:
     """How far the run in ``folder`` is (:func:`~sb3_t4.experiments.checkpoints.run_progress`)."""
     return run_progress((folder / DONE).is_file(), lambda: read_checkpoint(folder))
 
 
-def _archived_progress(tar: tarfile.TarFile, names: set[str], run: str) -> float:
-    """:func:`_progress` of the copy of ``run`` in ``tar``, read from its members without extracting them."""
+#: What makes a folder a run folder, as ``pack`` finds them: unpack puts no run inside another one.
+_MARKERS = (SPEC, DONE, "train.log")
+#: How to make an archive that ``unpack`` takes, for its messages.
+_HOW = "make it from the log dir: `python -m sb3_t4.experiments pack`, or `tar czf runs.tar.gz -C LOG_DIR RUN_FOLDER ...`"
+_READ_ERRORS = (tarfile.TarError, EOFError, OSError, zlib.error, lzma.LZMAError)
 
-    def checkpoint() -> dict[str, Any] | None:
-        latest = f"{run}/{CHECKPOINT}/{LATEST}"
-        source = tar.extractfile(latest) if latest in names else None
+
+def _reason(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def _cannot_read(archive: Path, error: BaseException) -> InputError:
+    return InputError(
+        f"{archive} cannot be read ({_reason(error)}): it is damaged or cut short; copy it again, or pack the runs again "
+        "where they are"
+    )
+
+
+def _files(archive: Path, tar: tarfile.TarFile) -> dict[PurePosixPath, tarfile.TarInfo]:
+    """
+    The archive's regular files by their normalised paths (``./a//b/done.json`` is ``a/b/done.json``); folders are
+    made as their files need them.
+
+    :raises InputError: a member outside the log dir (an absolute path, ``..``), a link, a device, or a file where
+        another member needs a folder
+    """
+    files: dict[PurePosixPath, tarfile.TarInfo] = {}
+    for member in tar.getmembers():
+        path = PurePosixPath(member.name)
+        if path.is_absolute() or ".." in path.parts:
+            raise InputError(f"{archive} holds {member.name!r}, a path outside the log dir; {_HOW}")
+        if not (member.isfile() or member.isdir()):
+            kind = "a symbolic link" if member.issym() else "a hard link" if member.islnk() else "a device or FIFO"
+            raise InputError(
+                f"{archive} holds {kind}, {member.name!r}; unpack places regular files and folders only: {_HOW} "
+                "(pack stores what links point to)"
+            )
+        if member.isfile():
+            if not path.parts:
+                raise InputError(f"{archive} holds a file named {member.name!r}, which has no name to place; {_HOW}")
+            files[PurePosixPath(*path.parts)] = member
+    folders = {parent for path in files for parent in path.parents}
+    clash = sorted(str(path) for path in files if path in folders)
+    if clash:
+        raise InputError(f"{archive} holds {clash[0]!r} both as a file and as a folder; {_HOW}")
+    return files
+
+
+def _runs(archive: Path, files: dict[PurePosixPath, tarfile.TarInfo]) -> list[PurePosixPath]:
+    """
+    The run folders of the archive: the folders of its ``done.json`` files and of its checkpoints' ``latest.json``.
+
+    :raises InputError: none, one at the top of the archive (made inside a run folder), or one inside another
+    """
+    runs: set[PurePosixPath] = set()
+    for path in files:
+        if path.name == DONE:
+            runs.add(path.parent)
+        elif path.name == LATEST and path.parent.name == CHECKPOINT:
+            runs.add(path.parent.parent)
+    if not runs:
+        raise InputError(
+            f"{archive} holds no run folder (no <preset>/<variant>/<env>/seed_<seed>/done.json, nor a checkpoint's "
+            f"latest.json); {_HOW}"
+        )
+    for run in sorted(runs):
+        inside = next((parent for parent in run.parents if parent in runs), None)
+        if inside is not None:
+            where = f"{inside}/" if inside.parts else "the top of the archive"
+            raise InputError(f"{archive} holds the run folder {run}/ inside another run folder, {where}; {_HOW}")
+    return sorted(runs)
+
+
+def _read_records(
+    tar: tarfile.TarFile, files: dict[PurePosixPath, tarfile.TarInfo], runs: list[PurePosixPath]
+) -> dict[PurePosixPath, bytes]:
+    """The ``done.json``, ``spec.json`` and ``checkpoint/latest.json`` of every run, read in one pass over the archive."""
+    wanted = [run / name for run in runs for name in (DONE, SPEC, f"{CHECKPOINT}/{LATEST}")]
+    found = sorted((files[path].offset_data, path) for path in wanted if path in files)
+    contents = {}
+    for _, path in found:
+        source = tar.extractfile(files[path])
+        assert source is not None
+        contents[path] = source.read()
+    return contents
+
+
+def _archived_run(
+    run: PurePosixPath, files: dict[PurePosixPath, tarfile.TarInfo], contents: dict[PurePosixPath, bytes]
+) -> tuple[float, dict[str, Any] | None, str | None]:
+    """
+    The copy of ``run`` in the archive, read from its members without extracting them: how far it is
+    (:func:`_progress`'s rule), its record (``done.json``, or the ``spec.json`` of a checkpoint), and what is wrong with
+    it, if anything (then it is not unpacked).
+    """
+    again = "pack it again where it ran"
+    if run / DONE in contents:
         try:
-            state = json.load(source) if source is not None else None
-        except ValueError:
-            return None
-        return checkpoint_state(state, lambda model: f"{run}/{CHECKPOINT}/{model}" in names)
+            return float("inf"), parse_record(contents[run / DONE]), None
+        except ValueError as error:
+            return -1.0, None, f"the archive's {run / DONE} {error}: {again}"
+    latest = run / CHECKPOINT / LATEST
+    try:
+        state = json.loads(contents[latest])
+    except ValueError:
+        state = None
+    checkpoint = checkpoint_state(state, lambda model: run / CHECKPOINT / model in files)
+    if checkpoint is None:
+        return -1.0, None, f"the archive's {latest} is not a complete checkpoint (an integer step and its model): {again}"
+    if run / SPEC not in contents:
+        return -1.0, None, f"the archive's {run} has a checkpoint but no {SPEC}, the spec it was started for: {again}"
+    try:
+        return float(checkpoint["steps"]), parse_record(contents[run / SPEC]), None
+    except ValueError as error:
+        return -1.0, None, f"the archive's {run / SPEC} {error}: {again}"
 
-    return run_progress(f"{run}/{DONE}" in names, checkpoint)
+
+def _check_place(archive: Path, run: PurePosixPath, record: dict[str, Any] | None) -> None:
+    """
+    Refuse a run at the top of the archive (made inside a run folder), or one that is not in the folder its record
+    (None: unreadable) names, ``<preset>/<variant>/<env>/seed_<seed>`` at the end of its path (made in another folder
+    than a log dir).
+    """
+    if record is None:
+        if not run.parts:
+            raise InputError(
+                f"{archive} holds a run at its top (./{DONE} or ./{CHECKPOINT}/{LATEST}): it was made inside a run "
+                f"folder; make it from the log dir, `tar czf {archive.name} -C LOG_DIR <preset>/<variant>/<env>/"
+                "seed_<seed>`, or with `python -m sb3_t4.experiments pack`"
+            )
+        return
+    try:
+        expected = run_path(record["preset"], record["variant"], record["env"], record["seed"])
+    except ValueError as error:
+        raise InputError(f"{archive}: the record of {run or 'the run at its top'} names no run folder ({error})") from None
+    if run.parts[-len(expected.parts) :] != expected.parts:
+        found = f"{run}/" if run.parts else "the top of the archive (it was made inside the run folder)"
+        raise InputError(
+            f"{archive} holds the run {expected} at {found}: make it from the log dir, "
+            f"`tar czf {archive.name} -C LOG_DIR {expected}`, or with `python -m sb3_t4.experiments pack`"
+        )
+
+
+def _local_problem(log_dir: Path, run: PurePosixPath) -> str | None:
+    """Why ``run`` cannot go into ``log_dir`` (inside a run folder there, or over a link, a file or a folder of runs)."""
+    target = log_dir / run
+    for folder in [log_dir, *(log_dir / parent for parent in reversed(run.parents) if parent.parts)]:
+        if folder.exists() and not folder.is_dir():
+            return f"{folder} is a file, not a folder: move it away and unpack again"
+        if any((folder / marker).exists() for marker in _MARKERS) or (folder / CHECKPOINT).is_dir():
+            return f"{target} would be inside the run folder {folder}: unpack into the log dir that holds the run folders"
+    if target.is_symlink() or (target.exists() and not target.is_dir()):
+        return f"{target} is a link or a file, not a run folder: move it away and unpack again"
+    if target.is_dir():
+        inner = next((p for marker in _MARKERS for p in target.rglob(marker) if p.parent != target), None)
+        if inner is not None:
+            return f"{target} holds another run folder, {inner.parent}, so it is not one: move it away and unpack again"
+    return None
+
+
+def _extract(
+    tar: tarfile.TarFile, members: list[tuple[PurePosixPath, tarfile.TarInfo]], staging: Path
+) -> list[tuple[Path, Path]]:
+    """Write ``members`` (relative to their run folder) under ``staging``, the run folder's own ``done.json``,
+    ``spec.json`` and ``train.log`` under other names (a stopped unpack leaves nothing that looks like a run); returns
+    those as ``(held, final)`` pairs."""
+    held = []
+    for relative, member in sorted(members, key=lambda item: item[1].offset_data):
+        target = staging / relative
+        if len(relative.parts) == 1 and relative.name in _MARKERS:
+            held.append((target.with_name(target.name + ".unpacking"), target))
+            target = held[-1][0]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        source = tar.extractfile(member)
+        assert source is not None
+        with open(target, "wb") as file:
+            shutil.copyfileobj(source, file)
+        os.utime(target, (member.mtime, member.mtime))
+    return held
+
+
+def _expand_buffers(staging: Path) -> None:
+    """Write each compact replay buffer under ``staging`` back as the ``replay_buffer.pkl`` it was made from."""
+    from stable_baselines3.common.save_util import save_to_pkl
+
+    for compact in staging.rglob(COMPACT):
+        with np.load(compact) as arrays:
+            buffer = expand_buffer(dict(arrays))
+        save_to_pkl(compact.with_name(BUFFER), buffer)
+        compact.unlink()
 
 
 def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:
     """
-    Put the runs of ``archive`` (written by :func:`pack`, or a plain tar of finished run folders) into ``log_dir``,
-    before ``run`` starts there; returns the run folders by what happened: ``unpacked`` (new in ``log_dir``),
-    ``replaced`` (the archive's copy is further on: finished, or a later checkpoint, than the one in ``log_dir``, which
-    is deleted) and ``kept`` (the one in ``log_dir`` is as far or further on).
+    Put the runs of ``archive`` (written by :func:`pack`, or a plain tar of run folders made from the log dir) into
+    ``log_dir``, before ``run`` starts there; returns the run folders by what happened: ``unpacked`` (new in
+    ``log_dir``), ``replaced`` (the archive's copy is further on: finished, or a later checkpoint, than the one in
+    ``log_dir``, which is deleted), ``kept`` (the one in ``log_dir`` is as far or further on) and ``refused`` (one line
+    each, saying why and what to do: the archive's copy is damaged, or its place in ``log_dir`` is not a run folder).
+
+    Nothing in ``log_dir`` changes but the run folders of the archive: each is written beside its place and renamed
+    into it once complete. A member's name is read as a path (``./a//b`` is ``a/b``), and a run's folder is the one its
+    record names (``<preset>/<variant>/<env>/seed_<seed>``, at the end of its path in the archive).
+
+    :raises InputError: before anything changes, for an archive that cannot be read (damaged, cut short) or that holds
+        something unpack does not place: a link, a path outside the log dir, no run folder, a run at its top (an
+        archive made inside a run folder), a run inside another or away from the folder its record names
     """
     archive, log_dir = Path(archive), Path(log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    done: dict[str, list[str]] = {"unpacked": [], "replaced": [], "kept": []}
-    with tarfile.open(archive) as tar:
-        unsafe = [member.name for member in tar.getmembers() if not _safe(member)]
-        if unsafe:
-            raise ValueError(f"{archive} holds links or paths outside its log dir: {unsafe[:3]}")
-        members = [member for member in tar.getmembers() if member.isfile()]
-        runs = sorted(
-            {
-                member.name[: -len(f"/{DONE}")]
-                if member.name.endswith(f"/{DONE}")
-                else member.name[: -len(f"/{CHECKPOINT}/{LATEST}")]
-                for member in members
-                if member.name.endswith(f"/{DONE}") or member.name.endswith(f"/{CHECKPOINT}/{LATEST}")
-            }
-        )
-        names = {member.name for member in members}
+    if not archive.is_file():
+        raise InputError(f"no archive {archive}")
+    done: dict[str, list[str]] = {"unpacked": [], "replaced": [], "kept": [], "refused": []}
+    try:
+        tar = tarfile.open(archive)
+    except _READ_ERRORS as error:
+        raise _cannot_read(archive, error) from None
+    with tar:
+        try:
+            files = _files(archive, tar)  # reads the whole archive: one cut short fails here
+            runs = _runs(archive, files)
+            contents = _read_records(tar, files, runs)
+        except _READ_ERRORS as error:
+            raise _cannot_read(archive, error) from None
+        plans = []
         for run in runs:
-            local, staging = log_dir / run, log_dir / (run + ".unpacking")
-            shutil.rmtree(staging, ignore_errors=True)  # left by an unpack that was stopped
-            if local.exists() and _progress(local) >= _archived_progress(tar, names, run):
-                done["kept"].append(run)
+            progress, record, problem = _archived_run(run, files, contents)
+            _check_place(archive, run, record)
+            plans.append((run, progress, problem))
+        log_dir.mkdir(parents=True, exist_ok=True)
+        for run, progress, problem in plans:
+            problem = problem or _local_problem(log_dir, run)
+            if problem is not None:
+                done["refused"].append(f"{run}: {problem}")
                 continue
-            for member in members:
-                if member.name.startswith(run + "/"):
-                    target = staging / member.name[len(run) + 1 :]
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    source = tar.extractfile(member)
-                    assert source is not None
-                    with open(target, "wb") as file:
-                        shutil.copyfileobj(source, file)
-                    os.utime(target, (member.mtime, member.mtime))
-            for compact in staging.rglob(COMPACT):
-                from stable_baselines3.common.save_util import save_to_pkl
-
-                with np.load(compact) as arrays:
-                    buffer = expand_buffer(dict(arrays))
-                save_to_pkl(compact.with_name(BUFFER), buffer)
-                compact.unlink()
-            if local.exists():
-                shutil.rmtree(local)
-                done["replaced"].append(run)
-            else:
-                done["unpacked"].append(run)
-            os.replace(staging, local)
+            local = log_dir / run
+            if local.exists() and _progress(local) >= progress:
+                done["kept"].append(str(run))
+                continue
+            members = [(path.relative_to(run), member) for path, member in files.items() if run in path.parents]
+            local.parent.mkdir(parents=True, exist_ok=True)
+            work = Path(tempfile.mkdtemp(prefix=f".{local.name}.unpacking-", dir=local.parent))
+            try:
+                staging = work / "run"
+                try:
+                    held = _extract(tar, members, staging)
+                except _READ_ERRORS as error:
+                    raise _cannot_read(archive, error) from None
+                try:
+                    _expand_buffers(staging)
+                except (ValueError, OSError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as error:
+                    done["refused"].append(
+                        f"{run}: the archive's replay buffer ({COMPACT}) cannot be read ({_reason(error)}): pack it again "
+                        "where it ran"
+                    )
+                    continue
+                for temporary, final in held:
+                    os.replace(temporary, final)
+                replaced = local.exists()
+                if replaced:
+                    os.replace(local, work / "old")
+                try:
+                    os.replace(staging, local)
+                except OSError:
+                    if replaced:
+                        os.replace(work / "old", local)
+                    raise
+                done["replaced" if replaced else "unpacked"].append(str(run))
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
     return done

@@ -38,7 +38,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, TextIO
 
 import yaml
@@ -59,8 +59,10 @@ __all__ = [
     "execute_run",
     "is_zoo_baseline",
     "parent_death_kill",
+    "parse_record",
     "plan",
     "prepare_folder",
+    "run_path",
     "versions",
     "write_done",
 ]
@@ -69,6 +71,56 @@ __all__ = [
 TRACE_KEYS = (*(name for name, _, _ in TRACE_ARGUMENTS), "disagreement")
 DONE = "done.json"
 SPEC = "spec.json"
+#: The keys of a run record (``done.json``, ``spec.json``) that :func:`parse_record` requires: what places the run
+#: (:func:`run_path`) and what the analysis reads first.
+RECORD_KEYS = ("preset", "variant", "algo", "env", "seed", "steps")
+
+
+def run_path(preset: str, variant: str, env: str, seed: int) -> PurePosixPath:
+    """
+    A run's folder relative to its log dir, ``<preset>/<variant>/<env>/seed_<seed>`` (an env id such as
+    ``ALE/Pong-v5`` is two folders).
+
+    :raises ValueError: a name that is empty or holds ``.``, ``..`` or a backslash, whose folder could be the log dir,
+        one of its parents or another run's folder
+    """
+    for name in (preset, variant, env):
+        parts = str(name).split("/")
+        if any(part in ("", ".", "..") or "\\" in part for part in parts):
+            raise ValueError(f"a run folder's names must be plain folder names, got {name!r} (in {preset}/{variant}/{env})")
+    return PurePosixPath(preset, variant, env, f"seed_{int(seed)}")
+
+
+def parse_record(content: bytes | str) -> dict[str, Any]:
+    """
+    A run record (the content of ``done.json`` or ``spec.json``): a JSON object with the :data:`RECORD_KEYS`, ``seed``
+    and ``steps`` integers.
+
+    :raises ValueError: saying what is wrong with it, as the end of a sentence that starts with the file's name
+        (``is empty``, ``is not valid JSON (...)``, ``is not a run record (...)``)
+    """
+    try:
+        text = content.decode() if isinstance(content, bytes) else content
+    except UnicodeDecodeError as error:
+        raise ValueError(f"is not text ({error.reason} at byte {error.start})") from None
+    if not text.strip():
+        raise ValueError("is empty")
+    try:
+        record = json.loads(text)
+    except ValueError as error:
+        raise ValueError(f"is not valid JSON ({error})") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"is not a run record (a JSON {type(record).__name__}, not an object)")
+    missing = [key for key in RECORD_KEYS if key not in record]
+    if missing:
+        raise ValueError(f"is not a run record (no {', '.join(missing)})")
+    for key in ("seed", "steps"):
+        if isinstance(record[key], bool) or not isinstance(record[key], int):
+            raise ValueError(f"is not a run record ({key} is {record[key]!r}, not an integer)")
+    for key in ("preset", "variant", "algo", "env"):
+        if not isinstance(record[key], str) or not record[key]:
+            raise ValueError(f"is not a run record ({key} is {record[key]!r}, not a name)")
+    return record
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +137,8 @@ class RunSpec:
         return self.budget.env
 
     def folder(self, log_dir: str | Path) -> Path:
-        return Path(log_dir) / self.preset / self.variant.name / self.env / f"seed_{self.seed}"
+        """The run's folder under ``log_dir`` (:func:`run_path`)."""
+        return Path(log_dir) / run_path(self.preset, self.variant.name, self.env, self.seed)
 
     def params(self) -> list[tuple[str, str]]:
         """``-params`` overrides: the env's, then the variant's (later keys win, as in RL Zoo)."""
