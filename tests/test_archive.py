@@ -175,6 +175,7 @@ def test_pack_carries_finished_runs_and_the_newest_checkpoint_of_the_others(tmp_
         "finished": ["preset/finished/Env-v0/seed_0"],
         "checkpoint": ["preset/resumed/Env-v0/seed_0"],
         "left_out": ["preset/fresh/Env-v0/seed_0", "preset/older/Env-v0/seed_0"],
+        "unreadable": [],
     }
     with tarfile.open(tmp_path / "runs.tar.gz") as tar:
         names = set(tar.getnames())

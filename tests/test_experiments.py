@@ -14,6 +14,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tarfile
 import time
 from pathlib import Path
 
@@ -24,6 +25,8 @@ import yaml
 
 from sb3_t4.experiments import analysis, presets, references
 from sb3_t4.experiments.__main__ import main as experiments_main
+from sb3_t4.experiments.archive import pack
+from sb3_t4.experiments.errors import InputError
 from sb3_t4.experiments.runner import DONE, RunSpec, baseline_config, plan, single_thread_env
 
 HOPPER = references.REFERENCES["Hopper"]
@@ -455,7 +458,8 @@ def test_several_log_dirs_are_analysed_as_their_union(tmp_path, capsys):
     capsys.readouterr()
     assert experiments_main([*argv[:-4], "--out", str(tmp_path / "refused"), "--reps", "100"]) == 2
     error = capsys.readouterr().err
-    assert error.startswith("error: run synthetic/a/Hopper-v5/1 is in two folders") and error.count("\n") == 1
+    assert error.startswith("python -m sb3_t4.experiments analyze: error: run synthetic/a/Hopper-v5/1 is in two folders")
+    assert error.count("\n") == 1
     assert not (tmp_path / "refused" / "report.md").exists()
 
 
@@ -757,7 +761,7 @@ def test_spec_mismatch_is_refused(tmp_path):
     (folder / DONE).write_text(json.dumps(record))
     from sb3_t4.experiments.runner import is_done
 
-    with pytest.raises(RuntimeError, match="another spec"):
+    with pytest.raises(InputError, match="is a record of another spec"):
         is_done(folder, spec)
     (folder / DONE).write_text(json.dumps(spec.record()))
     assert is_done(folder, RunSpec(spec.preset, spec.variant, spec.budget, spec.seed))
@@ -787,3 +791,259 @@ def test_chunked_variants_are_compared_with_their_independent_twins(tmp_path):
     ablation = {(r["cap_length"], r["n_seeds"]) for r in result["ablation"]}
     assert ablation == {(5, 3), (20, 3)}  # the C = 1 runs only (3 seeds each, not 6)
     assert sorted(r["final"] for r in result["ablation"]) == pytest.approx([0.41, 0.51])  # seed means
+
+
+# ---------------------------------------------------------------------------------- damaged log dirs
+
+
+QUICK_ARGS = ["--preset", "quick", "--variants", "sac", "sac_t4", "--envs", "Pendulum-v1", "--seeds", "0", "1"]
+QUICK_ARGS += ["--steps", "300", "--eval-freq", "100", "--eval-episodes", "1"]
+
+
+def quick_specs() -> list[RunSpec]:
+    """The runs of QUICK_ARGS: sac and sac_t4 on Pendulum-v1, seeds 0 and 1, 300 steps."""
+    chosen = presets.get_preset("quick").select(
+        variants=["sac", "sac_t4"], envs=["Pendulum-v1"], seeds=[0, 1], steps=300, eval_freq=100, eval_episodes=1
+    )
+    return plan(chosen)
+
+
+def finished_like_the_runner(log_dir: Path, spec: RunSpec, final: float) -> Path:
+    """A finished run folder as the runner leaves it: spec.json, train.log, the zoo's run folder, TensorBoard events
+    (train/trace_length for T4) and done.json with the command (``-tb tb``) and wall time."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    folder = spec.folder(log_dir)
+    zoo = folder / "zoo" / spec.variant.algo / f"{spec.env}_1"
+    (zoo / spec.env).mkdir(parents=True)
+    (folder / "spec.json").write_text(json.dumps(spec.record()))
+    (folder / "train.log").write_text("$ python -m rl_zoo3.train\n")
+    results = np.array([[final - 200.0], [final - 100.0], [final]])
+    np.savez(zoo / "evaluations.npz", timesteps=np.array([100, 200, 300]), results=results, ep_lengths=np.ones((3, 1)))
+    config = {"operator": "t4", "cap_length": 5} if spec.variant.algo == "sac_t4" else {}
+    (zoo / spec.env / "config.yml").write_text(yaml.safe_dump(config))
+    writer = SummaryWriter(str(folder / "tb" / spec.env / "SACMultiStep_1"))
+    for step in (100, 200, 300):
+        writer.add_scalar("train/trace_length", 4.0 + spec.seed, step)
+    writer.close()
+    command = spec.command(folder)[1:]
+    (folder / DONE).write_text(json.dumps(dict(spec.record(), command=" ".join(command), wall_time_s=30.0)))
+    return folder
+
+
+@pytest.fixture
+def quick_logs(tmp_path):
+    """The four quick runs of QUICK_ARGS, finished."""
+    logs = tmp_path / "logs"
+    for spec in quick_specs():
+        finished_like_the_runner(logs, spec, final=-300.0 + 50 * spec.seed)
+    return logs
+
+
+def stat(path: Path) -> tuple[bytes, int]:
+    return path.read_bytes(), path.stat().st_mtime_ns
+
+
+def damage(folder: Path, form: str) -> Path:
+    """Damage the run in ``folder`` as a copy can: returns the damaged file (or the missing folder)."""
+    if form == "invalid JSON":
+        (folder / DONE).write_text('{"preset": "quick", "variant": "sac", "al')
+        return folder / DONE
+    if form == "empty JSON":
+        (folder / DONE).write_text("")
+        return folder / DONE
+    if form == "another spec":
+        record = json.loads((folder / DONE).read_text())
+        (folder / DONE).write_text(json.dumps(dict(record, params={**record["params"], "gamma": "0.5"})))
+        return folder / DONE
+    raise ValueError(form)
+
+
+@pytest.mark.parametrize("form", ["invalid JSON", "empty JSON", "another spec"])
+def test_a_damaged_record_is_named_in_one_line_by_every_command_and_left_as_it_is(tmp_path, quick_logs, capsys, form):
+    specs = {(spec.variant.name, spec.seed): spec for spec in quick_specs()}
+    broken = specs["sac", 1].folder(quick_logs)
+    path = damage(broken, form)
+    before = stat(path)
+    reason = {"invalid JSON": "is not valid JSON (", "empty JSON": "is empty", "another spec": "is a record of another spec"}
+    message = f"{path} {reason[form]}"
+    pending = specs["sac_t4", 1].folder(quick_logs)  # not finished here
+    (pending / DONE).unlink()
+
+    # run: the damaged run is not started, the unfinished one is, the finished ones are skipped
+    assert experiments_main(["run", *QUICK_ARGS, "--log-dir", str(quick_logs), "--dry-run"]) == 1
+    out = capsys.readouterr().out
+    assert "4 runs, 2 finished before (skipped), 1 not started (their records cannot be read, below), 1 to run" in out
+    (line,) = [line for line in out.splitlines() if "not started:" in line]
+    assert line == f"[benchmark] not started: {line.split('not started: ')[1]}" and message in line
+    assert "remove the run folder or use another --log-dir" in line or "delete the folder to run the run again" in line
+    planned = [line for line in out.splitlines() if line.startswith("  ")]
+    assert planned == ["  " + " ".join(specs["sac_t4", 1].command(pending)[1:])]
+
+    # list: named, counted as a run to do
+    assert experiments_main(["list", "--log-dir", str(quick_logs)]) == 0
+    out = capsys.readouterr().out
+    if form == "another spec":  # list reads records, not specs: a finished run of the preset
+        assert "cannot be read" not in out
+    else:
+        (line,) = [line.strip() for line in out.splitlines() if "cannot be read" in line]
+        assert line.startswith(f"cannot be read (counted as to do): {message}")
+
+    # pack: left out with its line; the others packed
+    archive = tmp_path / "runs.tar"
+    status = experiments_main(["pack", "--log-dir", str(quick_logs), "--out", str(archive)])
+    out = capsys.readouterr().out
+    with tarfile.open(archive) as tar:
+        names = tar.getnames()
+    if form == "another spec":
+        assert status == 0 and f"quick/sac/Pendulum-v1/seed_1/{DONE}" in names
+    else:
+        assert status == 1 and "and 1 runs that cannot be read" in out
+        (line,) = [line.strip() for line in out.splitlines() if "cannot be read):" in line]
+        assert line.startswith(f"left out (cannot be read): {message}")
+        assert not any(name.startswith("quick/sac/Pendulum-v1/seed_1") for name in names)
+        assert f"quick/sac/Pendulum-v1/seed_0/{DONE}" in names
+
+    # unpack, over this log dir, of a sound copy of every run: the damaged one is kept as it is, with its line
+    sound = tmp_path / "sound"
+    for spec in specs.values():
+        finished_like_the_runner(sound, spec, final=-300.0)
+    pack(sound, tmp_path / "sound.tar")
+    status = experiments_main(["unpack", str(tmp_path / "sound.tar"), "--log-dir", str(quick_logs)])
+    out = capsys.readouterr().out
+    if form == "another spec":  # a finished run: kept, as far on as the archive's
+        assert status == 0 and "0 runs unpacked, 1 replaced by the archive's (further on), 3 kept" in out
+    else:
+        assert status == 1 and "0 runs unpacked, 1 replaced by the archive's (further on), 2 kept" in out
+        (line,) = [line for line in out.splitlines() if "not unpacked:" in line]
+        assert "quick/sac/Pendulum-v1/seed_1: the log dir's copy is kept as it is: " + message in line
+
+    # analyze: the report of the others, the damaged run listed with its reason (another spec: it is a finished run)
+    report = tmp_path / "report"
+    argv = ["analyze", "--log-dir", str(quick_logs), "--out", str(report), "--reps", "50", "--random-episodes", "2"]
+    assert experiments_main(argv) == 0
+    out = capsys.readouterr().out
+    text = (report / "report.md").read_text()
+    if form == "another spec":
+        assert "left out" not in out and "Runs left out" not in text
+    else:
+        assert out.count("left out: ") == 1 and f"left out: {broken} (left out): {message}" in out
+        assert "## Runs left out: files that cannot be read" in text and f"- {broken} (left out): {message}" in text
+        assert "**3** (presets: quick), and 1 that cannot be read (left out, listed below)" in text
+        scores = pd.read_csv(report / "scores.csv", comment="#")
+        assert sorted(zip(scores.variant, scores.seed, strict=True)) == [("sac", 0), ("sac_t4", 0), ("sac_t4", 1)]
+    assert stat(path) == before  # no command rewrote the damaged file
+
+
+def test_analyze_reads_the_runs_that_remain_and_lists_the_others(tmp_path, capsys):
+    """
+    A truncated evaluations.npz, a done.json copied into another run's folder and a missing TensorBoard folder: the
+    first two runs are left out, the third is read without its scalars, all three are listed with their reason; the
+    comparisons are those of the log dir without the two runs, marked interim where a variant has fewer seeds than the
+    preset's three.
+    """
+    damaged, clean = tmp_path / "damaged", tmp_path / "clean"
+    t4 = {"operator": "t4", "cap_length": 5}
+    for root in (damaged, clean):
+        for seed in range(3):
+            for env, reference in (("Hopper-v5", HOPPER), ("Walker2d-v5", WALKER)):
+                fake_run(root, "a", "sac", env, seed, returns_of((0.2 + 0.1 * seed) * RAMP, reference))
+                scalars = {"train/trace_length": [(500, 4.0 + seed), (2500, 3.0 + seed)]}
+                returns = returns_of((0.3 + 0.05 * seed) * RAMP, reference)
+                folder = fake_run(root, "b", "sac_t4", env, seed, returns, t4, scalars)
+                record = json.loads((folder / DONE).read_text())  # started by the runner, with its TensorBoard folder
+                (folder / DONE).write_text(json.dumps(dict(record, command="-m rl_zoo3.train --algo sac_t4 -tb tb")))
+    run = damaged / "synthetic" / "{}" / "{}" / "seed_{}"
+    npz = Path(str(run).format("b", "Hopper-v5", 2)) / "zoo" / "sac_t4" / "Hopper-v5_1" / "evaluations.npz"
+    npz.write_bytes(npz.read_bytes()[:100])
+    misplaced = Path(str(run).format("a", "Hopper-v5", 1)) / DONE
+    misplaced.write_bytes((Path(str(run).format("a", "Hopper-v5", 0)) / DONE).read_bytes())
+    shutil.rmtree(Path(str(run).format("b", "Walker2d-v5", 1)) / "tb")
+    for variant, env, seed in (("b", "Hopper-v5", 2), ("a", "Hopper-v5", 1)):
+        shutil.rmtree(clean / "synthetic" / variant / env / f"seed_{seed}")
+    before = {path: stat(path) for path in damaged.rglob("*") if path.is_file()}
+
+    out = tmp_path / "report"
+    argv = ["analyze", "--log-dir", str(damaged), "--out", str(out), "--reps", "200"]
+    assert experiments_main(argv) == 0
+    console = capsys.readouterr().out.splitlines()
+    result = analysis.analyze(clean, tmp_path / "clean_report", reps=200, command="clean")
+    report = (out / "report.md").read_text()
+    lines = [line for line in report.splitlines() if line.startswith("- " + str(damaged))]
+    assert console == [f"left out: {line[2:]}" for line in lines] and len(lines) == 3
+    assert f"{npz.parents[3]} (left out): {npz} cannot be read (BadZipFile: " in lines[1]
+    assert lines[0].startswith(
+        f"- {misplaced.parent} (left out): {misplaced} is the record of the run synthetic/a/Hopper-v5/seed_0, not of this"
+    )
+    tb = Path(str(run).format("b", "Walker2d-v5", 1)) / "tb"
+    assert lines[2].startswith(f"- {tb.parent} (its TensorBoard scalars left out): {tb} holds no TensorBoard events")
+    assert "**10** (presets: synthetic), and 2 that cannot be read (left out, listed below)" in report
+
+    rows = pd.read_csv(out / "probability_of_improvement.csv", comment="#")
+    expected = pd.read_csv(tmp_path / "clean_report" / "probability_of_improvement.csv", comment="#")
+    columns = ["score", "x", "y", "p_x_better", "ci_low", "ci_high", "n_x", "n_y", "interim"]
+    pd.testing.assert_frame_equal(rows[columns], expected[columns])
+    assert set(zip(rows.n_x, rows.n_y, rows.interim, strict=True)) == {(2, 2, True)}
+    assert "(interim: 2 of 3 seeds)" in report and "3 of them are read on fewer seeds than their preset runs" in report
+    assert result["seeds"] == {"a": {"used": 2, "expected": 3}, "b": {"used": 2, "expected": 3}}
+    scores = pd.read_csv(out / "aggregates.csv", comment="#")
+    pd.testing.assert_frame_equal(scores, pd.read_csv(tmp_path / "clean_report" / "aggregates.csv", comment="#"))
+    trace = pd.read_csv(out / "trace_length.csv", comment="#")
+    assert dict(trace.groupby("env").n_seeds.max()) == {"Hopper-v5": 2, "Walker2d-v5": 2}  # Walker's seed 1 has none
+    assert {path: stat(path) for path in damaged.rglob("*") if path.is_file()} == before
+
+
+def test_a_checkpoint_that_cannot_be_read_or_has_no_spec_is_neither_resumed_nor_deleted(tmp_path, quick_logs, capsys):
+    """
+    Without done.json, a run folder goes on from its checkpoint or is deleted and started again; a checkpoint whose
+    ``spec.json`` is missing, or whose ``latest.json`` is cut short, is neither: ``run`` does not start the run and
+    ``pack`` leaves it out, each naming the file. A finished run without ``spec.json`` is still finished.
+    """
+    from sb3_t4.experiments.runner import read_record
+
+    specs = {(spec.variant.name, spec.seed): spec for spec in quick_specs()}
+    (specs["sac", 0].folder(quick_logs) / "spec.json").unlink()  # finished: done.json is enough
+    no_spec, cut = specs["sac", 1].folder(quick_logs), specs["sac_t4", 0].folder(quick_logs)
+    for folder in (no_spec, cut):
+        (folder / DONE).unlink()
+        (folder / "checkpoint" / "step_200").mkdir(parents=True)
+        (folder / "checkpoint" / "step_200" / "model.zip").write_bytes(b"a model")
+        (folder / "checkpoint" / "latest.json").write_text(json.dumps({"steps": 200, "model": "step_200/model.zip"}))
+    (no_spec / "spec.json").unlink()
+    (cut / "checkpoint" / "latest.json").write_text('{"steps": 200, "mod')
+    before = {path: stat(path) for path in quick_logs.rglob("*") if path.is_file()}
+    assert read_record(specs["sac", 0].folder(quick_logs), specs["sac", 0]).finished
+    assert read_record(specs["sac_t4", 1].folder(quick_logs)).finished
+
+    assert experiments_main(["run", *QUICK_ARGS, "--log-dir", str(quick_logs), "--dry-run"]) == 1
+    out = capsys.readouterr().out
+    assert "4 runs, 2 finished before (skipped), 2 not started (their records cannot be read, below), 0 to run" in out
+    refused = [line for line in out.splitlines() if line.startswith("[benchmark] not started: ")]
+    assert len(refused) == 2
+    assert any(f"{no_spec / 'spec.json'} is missing, so the checkpoint at step 200 is of no known spec" in x for x in refused)
+    assert any(f"{cut / 'checkpoint' / 'latest.json'} cannot be read (" in line for line in refused)
+    assert all(line.endswith("or delete the folder to run the run from step 0") for line in refused)
+
+    assert experiments_main(["pack", "--log-dir", str(quick_logs), "--out", str(tmp_path / "runs.tar")]) == 1
+    out = capsys.readouterr().out
+    assert "2 finished runs, 0 unfinished runs with their newest checkpoint; left out 0 unfinished runs without one" in out
+    assert out.count("left out (cannot be read): ") == 2
+    assert {path: stat(path) for path in quick_logs.rglob("*") if path.is_file()} == before
+
+
+def test_run_leaves_a_damaged_run_as_it_is_and_runs_the_rest(tmp_path, quick_logs):
+    """A real (tiny) grid: the run with a damaged done.json is not started and not deleted, the unfinished one is run,
+    and the command exits with status 1 after the others, naming the file."""
+    specs = {(spec.variant.name, spec.seed): spec for spec in quick_specs()}
+    broken, pending = specs["sac_t4", 0].folder(quick_logs), specs["sac", 1].folder(quick_logs)
+    (broken / DONE).write_text("")
+    shutil.rmtree(pending)
+    before = {path: stat(path) for path in broken.rglob("*") if path.is_file()}
+    tiny = ["--params", "policy_kwargs:dict(net_arch=[16])", "learning_starts:100", "--progress-interval", "1"]
+    command = [sys.executable, "-m", "sb3_t4.experiments", "run", *QUICK_ARGS, *tiny, "--log-dir", str(quick_logs)]
+    result = subprocess.run(command, env=single_thread_env(), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stdout[-3000:] + result.stderr[-3000:]
+    assert f"[benchmark] not started: {broken / DONE} is empty: copy the run folder again" in result.stdout
+    assert "runs 1/1 done (0 running, 0 failed)" in result.stdout and "Traceback" not in result.stderr
+    assert json.loads((pending / DONE).read_text())["seed"] == 1
+    assert {path: stat(path) for path in broken.rglob("*") if path.is_file()} == before

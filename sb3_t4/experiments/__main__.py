@@ -23,6 +23,7 @@ from pathlib import Path
 from sb3_t4.experiments.backends import BackendError, add_backend_arguments, backend_from_arguments
 from sb3_t4.experiments.discrepancy import add_arguments as discrepancy_arguments
 from sb3_t4.experiments.discrepancy import main as run_discrepancy
+from sb3_t4.experiments.errors import InputError
 from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
 
 
@@ -118,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"{found.assumed_core_hours:.2f} at speed.md's ({found.assumed_runs} runs), "
                     f"~{found.wall_hours(args.workers):.2f} h with {args.workers} workers"
                 )
+            for problem in found.unreadable:
+                print(f"    cannot be read (counted as to do): {problem}")
         return 0
     if args.command == "run":
         from sb3_t4.experiments.grid import run_preset
@@ -144,12 +147,12 @@ def main(argv: list[str] | None = None) -> int:
                 dry_run=args.dry_run,
                 backend=backend,
             )
-        except BackendError as error:
+        except (BackendError, InputError) as error:
             print(f"{parser.prog} run: error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
             return 130
-        return 1 if result["failed"] else 0
+        return 1 if result["failed"] or result["refused"] else 0
     if args.command == "tune":
         signal.signal(signal.SIGTERM, _sigterm)
         return tune.main(args)
@@ -164,9 +167,14 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{args.out}: {len(packed['finished'])} finished runs, {len(packed['checkpoint'])} unfinished runs "
                     f"with their newest checkpoint; left out {len(packed['left_out'])} unfinished runs without one"
+                    + (f" and {len(packed['unreadable'])} runs that cannot be read" if packed["unreadable"] else "")
                 )
                 for name in packed["left_out"]:
                     print(f"    left out (no checkpoint): {name}")
+                for problem in packed["unreadable"]:
+                    print(f"    left out (cannot be read): {problem}")
+                if packed["unreadable"]:
+                    return 1
             else:
                 unpacked = archive.unpack(args.archive, args.log_dir)
                 print(
@@ -182,11 +190,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
             return 2
         return 0
-    from sb3_t4.experiments.analysis import DuplicateRunError
     from sb3_t4.experiments.analysis import analyze as run_analysis
 
     try:
-        run_analysis(
+        result = run_analysis(
             [Path(folder) for folder in args.log_dir],
             Path(args.out),
             preset=args.preset,
@@ -196,9 +203,11 @@ def main(argv: list[str] | None = None) -> int:
             title=args.title,
             notes=args.notes.read_text() if args.notes else None,
         )
-    except DuplicateRunError as error:
-        print(f"error: {error}", file=sys.stderr)
+    except InputError as error:  # a run found in two log dirs
+        print(f"{parser.prog} analyze: error: {error}", file=sys.stderr)
         return 2
+    for line in result["unreadable"]:
+        print(f"left out: {line}")
     return 0
 
 

@@ -43,7 +43,7 @@ import numpy as np
 
 from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, run_progress
 from sb3_t4.experiments.errors import InputError
-from sb3_t4.experiments.runner import DONE, SPEC, parse_record, run_path
+from sb3_t4.experiments.runner import DONE, SPEC, parse_record, read_record, run_path
 
 __all__ = ["compact_buffer", "expand_buffer", "pack", "unpack"]
 
@@ -176,8 +176,9 @@ def _is_layout(value: Any) -> bool:
     )
 
 
-def _run_folders(log_dir: Path) -> Iterator[tuple[Path, str]]:
-    """Every run folder under ``log_dir`` with its state: ``"finished"``, ``"checkpoint"`` or ``"unfinished"``."""
+def _run_folders(log_dir: Path) -> Iterator[tuple[Path, str, str]]:
+    """Every run folder under ``log_dir`` with its state, ``"finished"``, ``"checkpoint"``, ``"unfinished"`` or
+    ``"unreadable"`` (:func:`~sb3_t4.experiments.runner.read_record`), and what cannot be read (or ``""``)."""
     seen: set[Path] = set()
     markers = [path for name in ("spec.json", DONE, "train.log") for path in log_dir.rglob(name)]
     for marker in sorted(markers):
@@ -185,19 +186,22 @@ def _run_folders(log_dir: Path) -> Iterator[tuple[Path, str]]:
         if folder in seen or CHECKPOINT in folder.relative_to(log_dir).parts or "zoo" in folder.relative_to(log_dir).parts:
             continue
         seen.add(folder)
-        if (folder / DONE).is_file():
-            yield folder, "finished"
+        state = read_record(folder)
+        if state.finished or state.unreadable:
+            yield folder, state.state, state.problem
         elif read_checkpoint(folder) is not None:
-            yield folder, "checkpoint"
+            yield folder, "checkpoint", ""
         else:
-            yield folder, "unfinished"
+            yield folder, "unfinished", ""
 
 
 def pack(log_dir: str | Path, out: str | Path) -> dict[str, list[str]]:
     """
     Write the runs under ``log_dir`` to the tar file ``out`` (compressed by its suffix: ``.tar.gz``, ``.tar.xz``, or
     none for ``.tar``); returns the run folders (relative to ``log_dir``) by state: ``finished``, ``checkpoint``
-    (unfinished, packed with its newest checkpoint) and ``left_out`` (unfinished without a checkpoint).
+    (unfinished, packed with its newest checkpoint), ``left_out`` (unfinished without a checkpoint) and ``unreadable``
+    (left out too: one line each naming the record that cannot be read, :func:`~sb3_t4.experiments.runner.read_record`,
+    and what to do; nothing of it is changed).
     """
     log_dir, out = Path(log_dir), Path(out)
     if not log_dir.is_dir():
@@ -207,16 +211,19 @@ def pack(log_dir: str | Path, out: str | Path) -> dict[str, list[str]]:
         raise ValueError(f"the archive's name must end in .tar, .tar.gz or .tar.xz, got {out.name}")
     if out.is_dir():
         raise ValueError(f"the archive {out} is a folder: give the name of the file to write")
-    packed: dict[str, list[str]] = {"finished": [], "checkpoint": [], "left_out": []}
+    packed: dict[str, list[str]] = {"finished": [], "checkpoint": [], "left_out": [], "unreadable": []}
     # A file of its own beside the archive (never one that was there), renamed over it once complete.
     temporary = out.with_name(f".{out.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
     temporary.touch(exist_ok=False)
     try:
         with tarfile.open(temporary, mode, dereference=True) as tar:  # a link is stored as what it points to
-            for folder, state in _run_folders(log_dir):
+            for folder, state, problem in _run_folders(log_dir):
                 name = folder.relative_to(log_dir).as_posix()
                 if state == "unfinished":
                     packed["left_out"].append(name)
+                    continue
+                if state == "unreadable":  # a damaged copy would go on to the other machine: named, for the user
+                    packed["unreadable"].append(problem)
                     continue
                 newest = None
                 if state == "checkpoint":
@@ -269,7 +276,7 @@ def _add_bytes(tar: tarfile.TarFile, name: str, content: bytes) -> None:
 
 def _progress(folder: Path) -> float:
     """How far the run in ``folder`` is (:func:`~sb3_t4.experiments.checkpoints.run_progress`)."""
-    return run_progress((folder / DONE).is_file(), lambda: read_checkpoint(folder))
+    return run_progress(read_record(folder).finished, lambda: read_checkpoint(folder))
 
 
 #: What makes a folder a run folder, as ``pack`` finds them: unpack puts no run inside another one.
@@ -508,6 +515,10 @@ def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:
                 done["refused"].append(f"{run}: {problem}")
                 continue
             local = log_dir / run
+            here = read_record(local)
+            if here.unreadable:  # neither a copy to keep nor one to delete: the user decides
+                done["refused"].append(f"{run}: the log dir's copy is kept as it is: {here.problem}")
+                continue
             if local.exists() and _progress(local) >= progress:
                 done["kept"].append(str(run))
                 continue

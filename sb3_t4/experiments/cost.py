@@ -9,11 +9,10 @@ single-core speeds only where nothing comparable has finished.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from sb3_t4.experiments.presets import STEPS_PER_SECOND, Preset, runs_of
-from sb3_t4.experiments.runner import DONE
+from sb3_t4.experiments.runner import DONE, read_record, run_path
 
 __all__ = ["PresetCost", "finished_speeds", "measured_cost"]
 
@@ -29,6 +28,8 @@ class PresetCost:
     measured_runs: int
     assumed_core_hours: float  # of the runs to do, priced by the speeds of benchmarks/speed.md
     assumed_runs: int
+    #: the runs whose record cannot be read (priced as runs to do), one line each naming the file and what to do
+    unreadable: tuple[str, ...] = ()
 
     @property
     def total_core_hours(self) -> float:
@@ -43,10 +44,13 @@ def finished_speeds(log_dir: str | Path) -> dict[tuple[str, str], list[float]]:
     """Seconds per env step of every finished run under ``log_dir``, keyed by ``(variant, env)`` and ``(algo, env)``."""
     speeds: dict[tuple[str, str], list[float]] = {}
     for done in Path(log_dir).rglob(DONE):
+        state = read_record(done.parent)
+        if not state.finished:
+            continue
+        record = state.record or {}
         try:
-            record = json.loads(done.read_text())
             seconds = float(record["wall_time_s"]) / float(record["steps"])
-        except (OSError, ValueError, KeyError, ZeroDivisionError):
+        except (TypeError, ValueError, KeyError, ZeroDivisionError):
             continue
         speeds.setdefault((record["variant"], record["env"]), []).append(seconds)
         speeds.setdefault((f"algo:{record['algo']}", record["env"]), []).append(seconds)
@@ -59,15 +63,18 @@ def measured_cost(preset: Preset, log_dir: str | Path) -> PresetCost:
     speeds = finished_speeds(log_dir)
     done_s = measured_s = assumed_s = 0.0
     finished = measured_runs = assumed_runs = 0
+    unreadable = []
     runs = runs_of(preset)
     for variant, budget, seed in runs:
-        path = log_dir / preset.name / variant.name / budget.env / f"seed_{seed}" / DONE
-        if path.is_file():
+        state = read_record(log_dir / run_path(preset.name, variant.name, budget.env, seed))
+        if state.unreadable:
+            unreadable.append(state.problem)
+        elif state.finished:
             try:
-                done_s += float(json.loads(path.read_text())["wall_time_s"])
+                done_s += float((state.record or {})["wall_time_s"])
                 finished += 1
                 continue
-            except (OSError, ValueError, KeyError):
+            except (TypeError, ValueError, KeyError):
                 pass
         known = speeds.get((variant.name, budget.env))
         factor = 1.0
@@ -89,4 +96,5 @@ def measured_cost(preset: Preset, log_dir: str | Path) -> PresetCost:
         measured_runs=measured_runs,
         assumed_core_hours=assumed_s / 3600,
         assumed_runs=assumed_runs,
+        unreadable=tuple(unreadable),
     )

@@ -13,7 +13,7 @@ from typing import TextIO
 
 from sb3_t4.experiments.backends import Backend, LocalBackend
 from sb3_t4.experiments.presets import Preset
-from sb3_t4.experiments.runner import is_done, plan
+from sb3_t4.experiments.runner import plan, read_record
 
 __all__ = ["run_preset"]
 
@@ -43,27 +43,36 @@ def run_preset(
     :param dry_run: only print the plan (the zoo commands) and what would be skipped
     :param extra_env: environment variables added to every zoo process
     :param backend: where the runs execute (:mod:`sb3_t4.experiments.backends`: local, Ray or Slurm)
-    :return: ``{"skipped": [...], "finished": [...], "failed": [...]}`` (run folders)
+    :return: ``{"skipped": [...], "finished": [...], "failed": [...], "refused": [...]}`` (run folders; ``refused``: not
+        started because their record cannot be read, :func:`~sb3_t4.experiments.runner.read_record`, each named in a
+        line of ``stream``)
     """
     stream = stream or sys.stdout
     log_dir = Path(log_dir)
     backend = backend if backend is not None else LocalBackend(n_jobs)
     specs = plan(preset)
-    result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": []}
-    todo = []
+    result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": [], "refused": []}
+    todo, problems = [], []
     for spec in specs:
         folder = spec.folder(log_dir)
-        if is_done(folder, spec):
+        state = read_record(folder, spec)
+        if state.finished:
             result["skipped"].append(str(folder))
+        elif state.unreadable:  # neither finished nor safe to delete: left as it is, for the user to look at
+            result["refused"].append(str(folder))
+            problems.append(state.problem)
         else:
             todo.append(spec)
     total_steps = sum(spec.budget.steps for spec in todo)
+    refused = f"{len(problems)} not started (their records cannot be read, below), " if problems else ""
     print(
         f"[benchmark] preset {preset.name}: {len(specs)} runs, {len(result['skipped'])} finished before (skipped), "
-        f"{len(todo)} to run ({total_steps} env steps) with {backend.describe()} in {log_dir}",
+        f"{refused}{len(todo)} to run ({total_steps} env steps) with {backend.describe()} in {log_dir}",
         file=stream,
         flush=True,
     )
+    for problem in problems:
+        print(f"[benchmark] not started: {problem}", file=stream, flush=True)
     if dry_run:
         for spec in todo:
             print("  " + " ".join(spec.command(spec.folder(log_dir))[1:]), file=stream)

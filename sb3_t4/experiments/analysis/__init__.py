@@ -7,7 +7,8 @@ wall time; written as ``report.md``, one CSV per table or figure and PNGs (each 
 Inputs, per finished run (a folder with ``done.json``, see :mod:`sb3_t4.experiments.runner`): RL Zoo's
 ``evaluations.npz`` (the evaluation returns), its saved ``config.yml`` (operator and cap length), its Monitor file
 (wall-clock time of each episode) and the TensorBoard events (``train/trace_length``, ``train/trace_coef``,
-``train/disagreement``).
+``train/disagreement``). A finished run a file of which cannot be read is left out (or read without its scalars) and
+listed in the report (:func:`~.loading.read_runs`).
 
 Scores of a run (normalised with :mod:`sb3_t4.experiments.references`):
 
@@ -22,7 +23,16 @@ Modules: :mod:`.loading` (runs), :mod:`.scores` (per-run scores and aggregates),
 CSV files start with ``#`` lines (the stamp): read them with ``pandas.read_csv(path, comment="#")``.
 """
 
-from sb3_t4.experiments.analysis.loading import TRACE_TAGS, DuplicateRunError, Run, load_runs, ordered_variants, wall_clock
+from sb3_t4.experiments.analysis.loading import (
+    TRACE_TAGS,
+    DuplicateRunError,
+    Run,
+    UnreadableRun,
+    load_runs,
+    ordered_variants,
+    read_runs,
+    wall_clock,
+)
 from sb3_t4.experiments.analysis.report import Context, analyze
 from sb3_t4.experiments.analysis.scores import (
     SCORES,
@@ -45,6 +55,7 @@ __all__ = [
     "Context",
     "DuplicateRunError",
     "Run",
+    "UnreadableRun",
     "aggregate_scores",
     "analyze",
     "auc",
@@ -54,6 +65,7 @@ __all__ = [
     "load_runs",
     "ordered_variants",
     "probability_of_improvement",
+    "read_runs",
     "run_scores",
     "score_matrix",
     "stratified_bootstrap_ci",

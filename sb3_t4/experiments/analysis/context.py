@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_t4.experiments.analysis.loading import Run
+from sb3_t4.experiments.analysis.loading import Run, UnreadableRun
 from sb3_t4.experiments.references import Published
 from sb3_t4.reporting import hardware, versions
 
@@ -96,6 +96,10 @@ class Context:
     poi_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     trace_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     ablation_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    #: the finished runs left out (or read without their scalars) because a file of theirs cannot be read
+    unreadable: list[UnreadableRun] = dataclasses.field(default_factory=list)
+    #: variant -> the number of seeds its preset runs (a reading on fewer is interim)
+    expected_seeds: dict[str, int] = dataclasses.field(default_factory=dict)
 
     def group(self, **match: Any) -> list[Run]:
         """The runs whose attributes equal ``match`` (``variant=..., env=...``)."""

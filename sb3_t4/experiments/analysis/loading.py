@@ -3,24 +3,29 @@
 from __future__ import annotations
 
 import dataclasses
-import json
+import warnings
+import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sb3_t4.experiments.runner import DONE
+from sb3_t4.experiments.errors import InputError
+from sb3_t4.experiments.runner import DONE, read_record, run_path
 from sb3_t4.operators import OPERATORS
 
 __all__ = [
     "TRACE_TAGS",
     "DuplicateRunError",
     "Run",
+    "UnreadableRun",
     "independent_twin",
     "is_t4",
     "load_runs",
     "ordered_variants",
+    "read_runs",
     "wall_clock",
 ]
 
@@ -93,21 +98,84 @@ class Run:
         return str(self.operator_kwargs.get("disagreement", "paper")).strip("'\"")
 
 
+@dataclasses.dataclass(frozen=True)
+class UnreadableRun:
+    """
+    A finished run the analysis leaves out, because a file of it cannot be read (``scalars_only``: only its TensorBoard
+    scalars are left out, and the run is read for its scores).
+
+    :param folder: the run folder
+    :param problem: the file and what is wrong with it, with what to do
+    :param preset: the run's preset, from its record or, when that cannot be read, from its folder
+    """
+
+    folder: Path
+    problem: str
+    preset: str | None = None
+    scalars_only: bool = False
+
+    @property
+    def line(self) -> str:
+        left_out = "its TensorBoard scalars left out" if self.scalars_only else "left out"
+        return f"{self.folder} ({left_out}): {self.problem}"
+
+
+class _Unreadable(Exception):
+    """A file of a run that cannot be read: its path and what is wrong."""
+
+    def __init__(self, path: Path, what: str):
+        super().__init__(f"{path} {what}")
+
+
+#: What to do about a file of a finished run that cannot be read.
+_COPY_AGAIN = "copy the run folder again from where it ran, or delete the folder to run the run again"
+#: What reading a damaged .npz (a zip file) or YAML file can raise.
+_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+def _reason(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def _evaluations(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The evaluation steps and the mean return of each evaluation in RL Zoo's ``evaluations.npz`` at ``path``."""
+    try:
+        with np.load(path) as evaluations:
+            timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
+            returns = np.asarray(evaluations["results"], dtype=float).mean(axis=1)
+    except FileNotFoundError:
+        raise
+    except _READ_ERRORS as error:
+        raise _Unreadable(path, f"cannot be read ({_reason(error)})") from None
+    if timesteps.ndim != 1 or returns.shape != timesteps.shape:
+        raise _Unreadable(path, f"holds {timesteps.shape} steps for {returns.shape} returns")
+    return timesteps, returns
+
+
 def _read_config(path: Path) -> dict[str, Any]:
     import yaml
 
     if not path.is_file():
         return {}
-    with open(path) as file:
-        loaded = yaml.load(file, Loader=yaml.UnsafeLoader)  # the zoo saves an OrderedDict
-    return dict(loaded or {})
+    try:
+        with open(path) as file:
+            loaded = yaml.load(file, Loader=yaml.UnsafeLoader)  # the zoo saves an OrderedDict
+        return dict(loaded or {})
+    except (OSError, ValueError, TypeError, yaml.YAMLError) as error:
+        raise _Unreadable(path, f"cannot be read ({_reason(error)})") from None
 
 
 def _read_scalars(
-    folder: Path, tags: Sequence[str] = TRACE_TAGS, pattern: str = "tb/**/events.out.tfevents.*"
+    folder: Path, tags: Sequence[str] = TRACE_TAGS, pattern: str = "tb/**/events.out.tfevents.*", expected: bool = False
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The ``tags`` logged in the TensorBoard event files ``pattern`` (under ``folder``); raises :class:`_Unreadable`
+    when there are none though the run was started with them (``expected``)."""
     files = sorted(folder.glob(pattern))
     if not files:
+        if expected:
+            where = folder / pattern.split("/events.out.tfevents.")[0].replace("/**", "")
+            raise _Unreadable(where, "holds no TensorBoard events, though the run was started with them")
         return {}
     try:
         from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -116,7 +184,10 @@ def _read_scalars(
     found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for path in files:
         accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})
-        accumulator.Reload()
+        try:
+            accumulator.Reload()
+        except Exception as error:  # what TensorBoard's reader raises for a damaged file is its own
+            raise _Unreadable(path, f"cannot be read ({_reason(error)})") from None
         for tag in tags:
             if tag in accumulator.Tags().get("scalars", []):
                 events = accumulator.Scalars(tag)
@@ -152,28 +223,45 @@ def wall_clock(monitor_csv: Path, timesteps: np.ndarray) -> np.ndarray | None:
     return times
 
 
-def _read_run(folder: Path, record: dict[str, Any], read_scalars: bool) -> Run | None:
+def _with_tensorboard(record: dict[str, Any]) -> bool:
+    """Whether the run was started with a TensorBoard folder (``-tb`` in its command, as the runner starts runs)."""
+    return "-tb" in str(record.get("command", "")).split()
+
+
+def _read_run(folder: Path, record: dict[str, Any], read_scalars: bool, problems: list[_Unreadable]) -> Run:
     """
-    One finished run from its folder; None without evaluations. A run made of several segments (``segments`` in
-    ``done.json``: it went on from checkpoints, :mod:`sb3_t4.experiments.checkpoints`) is read as one: each segment
-    gives its evaluations and scalars after its start, up to the next segment's start, and its wall-clock times
-    after the compute time of the run before it.
+    One finished run from its folder. A run made of several segments (``segments`` in ``done.json``: it went on from
+    checkpoints, :mod:`sb3_t4.experiments.checkpoints`) is read as one: each segment gives its evaluations and scalars
+    after its start, up to the next segment's start, and its wall-clock times after the compute time of the run before
+    it.
+
+    :raises _Unreadable: no evaluations, or evaluations or a config that cannot be read
+    :param problems: where the TensorBoard scalars that cannot be read go (the run is read without them)
     """
+
+    def logged(pattern: str = "tb/**/events.out.tfevents.*", expected: bool = False) -> dict:
+        if not read_scalars:
+            return {}
+        try:
+            return _read_scalars(folder, pattern=pattern, expected=expected)
+        except _Unreadable as problem:
+            problems.append(problem)
+            return {}
+
     segments = record.get("segments")
     if not segments:
         candidates = sorted(folder.glob(f"zoo/*/{record['env']}_*/evaluations.npz"))
         if not candidates:
-            return None
+            raise _Unreadable(folder / "zoo" / record["algo"] / f"{record['env']}_1" / "evaluations.npz", "is missing")
         zoo_run = candidates[0].parent
-        evaluations = np.load(zoo_run / "evaluations.npz")
-        timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
+        timesteps, returns = _evaluations(zoo_run / "evaluations.npz")
         return Run(
             folder=folder,
             record=record,
             timesteps=timesteps,
-            returns=np.asarray(evaluations["results"], dtype=float).mean(axis=1),
+            returns=returns,
             config=_read_config(zoo_run / record["env"] / "config.yml"),
-            scalars=_read_scalars(folder) if read_scalars else {},
+            scalars=logged(expected=_with_tensorboard(record)),
             wall_times=wall_clock(zoo_run / "0.monitor.csv", timesteps),
         )
     parts_t, parts_r, parts_w = [], [], []
@@ -184,22 +272,19 @@ def _read_run(folder: Path, record: dict[str, Any], read_scalars: bool) -> Run |
         start = int(segment["start"])
         zoo_run = folder / "zoo" / record["algo"] / segment["zoo"]
         try:
-            evaluations = np.load(zoo_run / "evaluations.npz")
-        except OSError:
+            timesteps, returns = _evaluations(zoo_run / "evaluations.npz")
+        except FileNotFoundError:
             continue  # a segment that stopped before its first evaluation
-        timesteps = np.asarray(evaluations["timesteps"], dtype=np.int64)
         keep = (timesteps > start) if end is None else (timesteps > start) & (timesteps <= end)
         parts_t.append(timesteps[keep])
-        parts_r.append(np.asarray(evaluations["results"], dtype=float).mean(axis=1)[keep])
+        parts_r.append(returns[keep])
         seconds = wall_clock(zoo_run / "0.monitor.csv", timesteps[keep] - start)
         if seconds is None:
             wall_known = wall_known and not keep.any()
         else:
             parts_w.append(seconds + float(segment.get("wall_time_s", 0.0)))
-        if read_scalars and segment.get("tensorboard"):
-            for tag, (steps, values) in _read_scalars(
-                folder, pattern=f"{segment['tensorboard']}/events.out.tfevents.*"
-            ).items():
+        if segment.get("tensorboard"):
+            for tag, (steps, values) in logged(f"{segment['tensorboard']}/events.out.tfevents.*", expected=True).items():
                 within = (steps > start) if end is None else (steps > start) & (steps <= end)
                 if tag in scalars:
                     steps, values = (
@@ -210,7 +295,7 @@ def _read_run(folder: Path, record: dict[str, Any], read_scalars: bool) -> Run |
                     steps, values = steps[within], values[within]
                 scalars[tag] = (steps, values)
     if not parts_t:
-        return None
+        raise _Unreadable(folder / "zoo" / record["algo"] / segments[-1]["zoo"] / "evaluations.npz", "is missing")
     first = folder / "zoo" / record["algo"] / segments[0]["zoo"]
     return Run(
         folder=folder,
@@ -223,7 +308,7 @@ def _read_run(folder: Path, record: dict[str, Any], read_scalars: bool) -> Run |
     )
 
 
-class DuplicateRunError(ValueError):
+class DuplicateRunError(InputError):
     """One run (preset, variant, env, seed) found in two folders of an analysis."""
 
 
@@ -232,22 +317,40 @@ def log_dirs_of(log_dir: str | Path | Sequence[str | Path]) -> list[Path]:
     return [Path(log_dir)] if isinstance(log_dir, str | Path) else [Path(folder) for folder in log_dir]
 
 
-def load_runs(log_dir: str | Path | Sequence[str | Path], preset: str | None = None, read_scalars: bool = True) -> list[Run]:
+def read_runs(
+    log_dir: str | Path | Sequence[str | Path], preset: str | Sequence[str] | None = None, read_scalars: bool = True
+) -> tuple[list[Run], list[UnreadableRun]]:
     """
-    Every finished run under ``log_dir`` (searched recursively for ``done.json``), optionally of one preset.
+    Every finished run under ``log_dir`` (searched recursively for ``done.json``), optionally of one preset (or of
+    several), and the finished runs that cannot be read: a ``done.json`` that is not a run record
+    (:func:`~sb3_t4.experiments.runner.parse_record`) or names another run folder, evaluations that are missing or
+    cannot be read (a truncated ``evaluations.npz``), a config that cannot be read; and, read without their scalars,
+    runs whose TensorBoard folder is missing or damaged. Nothing is changed in the folders.
 
     ``log_dir`` may be several folders, e.g. the log dirs of two installs that ran parts of one preset; a run (its
     preset, variant, env and seed) found in two of them is an error, since it would count as two seeds.
     """
-    runs = []
+    chosen = None if preset is None else {preset} if isinstance(preset, str) else set(preset)
+    runs, unreadable = [], []
     seen: dict[tuple[Any, ...], Path] = {}
-    dones = [done for folder in log_dirs_of(log_dir) for done in sorted(folder.rglob(DONE))]
-    for done in dones:
-        with open(done) as file:
-            record = json.load(file)
-        if preset is not None and record.get("preset") != preset:
-            continue
+    dones = [(root, done) for root in log_dirs_of(log_dir) for done in sorted(root.rglob(DONE))]
+    for root, done in dones:
         folder = done.parent
+        state = read_record(folder)
+        record = state.record
+        if record is None:  # which preset: the first folder under the log dir, as the runner lays them out
+            parts = folder.relative_to(root).parts
+            guess = parts[0] if len(parts) > 1 else None
+            if chosen is None or guess in chosen:
+                unreadable.append(UnreadableRun(folder, state.problem, guess))
+            continue
+        if chosen is not None and record["preset"] not in chosen:
+            continue
+        expected = run_path(record["preset"], record["variant"], record["env"], record["seed"])
+        if folder.absolute().parts[-len(expected.parts) :] != expected.parts:
+            problem = f"{done} is the record of the run {expected}, not of this folder: put the folders back as they were"
+            unreadable.append(UnreadableRun(folder, problem, record["preset"]))
+            continue
         key = (record.get("preset"), record.get("variant"), record.get("env"), record.get("seed"))
         if key in seen:
             if seen[key].resolve() == folder.resolve():
@@ -257,9 +360,26 @@ def load_runs(log_dir: str | Path | Sequence[str | Path], preset: str | None = N
                 "keep one, or analyse the log dirs apart"
             )
         seen[key] = folder
-        run = _read_run(folder, record, read_scalars)
-        if run is not None:
-            runs.append(run)
+        problems: list[_Unreadable] = []
+        try:
+            runs.append(_read_run(folder, record, read_scalars, problems))
+        except _Unreadable as problem:
+            unreadable.append(UnreadableRun(folder, f"{problem}: {_COPY_AGAIN}", record["preset"]))
+        else:
+            unreadable += [UnreadableRun(folder, f"{p}: {_COPY_AGAIN}", record["preset"], True) for p in problems]
+    return runs, unreadable
+
+
+def load_runs(
+    log_dir: str | Path | Sequence[str | Path], preset: str | Sequence[str] | None = None, read_scalars: bool = True
+) -> list[Run]:
+    """
+    Every finished run under ``log_dir`` that can be read (:func:`read_runs`), optionally of one preset; each run left
+    out, or read without its scalars, is named in a warning.
+    """
+    runs, unreadable = read_runs(log_dir, preset, read_scalars)
+    for run in unreadable:
+        warnings.warn(run.line, stacklevel=2)
     return runs
 
 

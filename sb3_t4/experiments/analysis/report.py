@@ -26,9 +26,9 @@ from sb3_t4.experiments.analysis.loading import (
     Run,
     independent_twin,
     is_t4,
-    load_runs,
     log_dirs_of,
     ordered_variants,
+    read_runs,
 )
 from sb3_t4.experiments.analysis.scores import (
     SCORES,
@@ -58,7 +58,57 @@ def _fmt(point: float, low: float | None = None, high: float | None = None, digi
     return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+def expected_seeds(runs: list[Run]) -> dict[str, int]:
+    """
+    ``variant -> the number of seeds its preset runs``: the preset's seeds (:data:`~sb3_t4.experiments.presets.PRESETS`)
+    or, for a preset not defined here, the most seeds that one of its variants finished on one env.
+    """
+    from sb3_t4.experiments.presets import PRESETS
+
+    seeds: dict[tuple[str, str, str], set[int]] = {}
+    for run in runs:
+        seeds.setdefault((run.record["preset"], run.variant, run.env), set()).add(run.seed)
+    most: dict[str, int] = {}
+    for (preset, _, _), found in seeds.items():
+        most[preset] = max(most.get(preset, 0), len(found))
+    expected: dict[str, int] = {}
+    for preset, variant, _ in seeds:
+        count = len(PRESETS[preset].seeds) if preset in PRESETS else most[preset]
+        expected[variant] = max(expected.get(variant, 0), count)
+    return expected
+
+
+def interim(ctx: Context, *variants: str) -> str:
+    """``" (interim: k of N seeds)"`` when one of ``variants`` is read on fewer seeds (those finished on every task)
+    than its preset runs, ``""`` otherwise."""
+    short = [
+        (len(ctx.seeds_used.get(variant, ())), ctx.expected_seeds[variant])
+        for variant in variants
+        if len(ctx.seeds_used.get(variant, ())) < ctx.expected_seeds.get(variant, 0)
+    ]
+    if not short:
+        return ""
+    used, expected = min(short)
+    return f" (interim: {used} of {expected} seeds)"
+
+
 # ---------------------------------------------------------------------------------- sections
+
+
+def unreadable_section(ctx: Context) -> None:
+    """The finished runs left out, or read without their scalars, because a file of theirs cannot be read."""
+    if not ctx.unreadable:
+        return
+    whole = sum(not run.scalars_only for run in ctx.unreadable)
+    ctx.report += ["", "## Runs left out: files that cannot be read", ""]
+    ctx.report += [
+        f"{whole} finished run(s) are left out of every number below, and {len(ctx.unreadable) - whole} are read "
+        "without their TensorBoard scalars (in the scores, not in the truncation lengths): a file of each cannot be "
+        "read. Nothing in their folders was changed; each line names the file and what to do. Where a variant is left "
+        "with fewer seeds than its preset runs, its aggregates and comparisons say so (interim).",
+        "",
+    ]
+    ctx.report += [f"- {run.line}" for run in ctx.unreadable]
 
 
 def runs_section(ctx: Context) -> None:
@@ -66,9 +116,12 @@ def runs_section(ctx: Context) -> None:
     runs = ctx.runs
     presets = sorted({run.record["preset"] for run in runs})
     ctx.report += ["", "## Runs", ""]
+    left_out = sum(not run.scalars_only for run in ctx.unreadable)
     ctx.report += [
         f"Finished runs found under {' and '.join(f'`{folder}`' for folder in ctx.log_dirs)}: **{len(runs)}** "
-        f"(presets: {', '.join(presets)}). "
+        f"(presets: {', '.join(presets)})"
+        + (f", and {left_out} that cannot be read (left out, listed below)" if left_out else "")
+        + ". "
         "Each is one `python -m rl_zoo3.train` process (single-threaded torch) with the zoo's YAML of its algorithm "
         "(for the zoo's one-step `sac`/`td3`: sb3_t4's `sac_t4`/`td3_t4` entry without the trace keys), the budget of "
         "the preset and the variant's `-params`. Scores are the mean return of the deterministic policy over the "
@@ -417,7 +470,12 @@ def probability_of_improvement_section(ctx: Context) -> None:
             }
             x_name, y_name, kind = comparisons[key]
             row = {"score": score, "kind": kind, "x": x_name, "y": y_name, **_ci("p_x_better", point, low, high)}
-            ctx.poi_rows.append({**row, **per_task})
+            seeds = {
+                "n_x": len(ctx.seeds_used[x_name]),
+                "n_y": len(ctx.seeds_used[y_name]),
+                "interim": bool(interim(ctx, x_name, y_name)),
+            }
+            ctx.poi_rows.append({**row, **per_task, **seeds})
     if ctx.poi_rows:
         ctx.writer.csv("probability_of_improvement.csv", ctx.poi_rows)
         figures.probability_of_improvement_figure(ctx)
@@ -654,7 +712,8 @@ def aggregates_text(ctx: Context) -> None:
         for variant in ctx.variants:
             if variant in ctx.aggregates[score]:
                 stats = ctx.aggregates[score][variant]
-                rows.append([ctx.labels[variant], len(ctx.seeds_used[variant]), *(_fmt(*stats[name]) for name in STATISTICS)])
+                n = f"{len(ctx.seeds_used[variant])}{interim(ctx, variant)}"
+                rows.append([ctx.labels[variant], n, *(_fmt(*stats[name]) for name in STATISTICS)])
         ctx.report += [f"### {score}", "", markdown_table(["variant", "n", *STATISTICS], rows), ""]
     rows = []
     for variant in ctx.variants:
@@ -694,18 +753,32 @@ def probability_of_improvement_text(ctx: Context) -> None:
                 "",
             ]
         rows = [
-            [row["score"], ctx.labels[row["x"]], ctx.labels[row["y"]], _fmt(row["p_x_better"], row["ci_low"], row["ci_high"])]
+            [
+                row["score"],
+                ctx.labels[row["x"]],
+                ctx.labels[row["y"]],
+                _fmt(row["p_x_better"], row["ci_low"], row["ci_high"]) + interim(ctx, row["x"], row["y"]),
+                f"{row['n_x']}, {row['n_y']}",
+            ]
             + [_fmt(row[f"p_{env}"]) for env in ctx.norm_envs]
             for row in shown
         ]
-        ctx.report.append(markdown_table(["score", "X", "Y", "P(X > Y)", *[f"P on {env}" for env in ctx.norm_envs]], rows))
+        headers = ["score", "X", "Y", "P(X > Y)", "seeds (X, Y)", *[f"P on {env}" for env in ctx.norm_envs]]
+        ctx.report.append(markdown_table(headers, rows))
         better = sum(row["ci_low"] > 0.5 for row in shown)
         worse = sum(row["ci_high"] < 0.5 for row in shown)
+        marked = sum(row["interim"] for row in shown)
         ctx.report += [
             "",
             f"Of these {len(shown)} comparisons, **{better}** have a CI entirely above 0.5 ({subject} better), "
             f"**{worse}** entirely below ({subject} worse) and **{len(shown) - better - worse}** contain 0.5 (the runs "
-            "cannot tell the two apart).",
+            "cannot tell the two apart)."
+            + (
+                f" {marked} of them are read on fewer seeds than their preset runs (interim: the fewest seeds of X and "
+                "Y, of the preset's)."
+                if marked
+                else ""
+            ),
         ]
 
 
@@ -761,28 +834,33 @@ def analyze(
 ) -> dict[str, Any]:
     """
     Read every finished run under ``log_dir`` (a folder, or several) and write ``report.md``, CSVs and PNGs into
-    ``out``.
+    ``out``. A run that cannot be read (:func:`~.loading.read_runs`) is left out and listed in the report (and in
+    ``result["unreadable"]``); a variant left with fewer seeds than its preset runs is read on the seeds that remain,
+    its aggregates and comparisons marked interim.
 
     :param preset: only runs of this preset (or of these presets; e.g. a cap ablation with its main runs)
     :param random_scores: random returns of tasks outside Table 4 (default: measured, ``random_episodes`` episodes)
     :param notes: Markdown inserted after the stamp (e.g. a reading of the numbers)
-    :return: the numbers of the report (``{"aggregates", "poi", "scores", "references", "ablation", ...}``)
+    :return: the numbers of the report (``{"aggregates", "poi", "scores", "references", "ablation", "seeds",
+        "unreadable", ...}``)
     """
     out = Path(out)
     log_dirs = log_dirs_of(log_dir)
     shown = str(log_dirs[0]) if len(log_dirs) == 1 else [str(folder) for folder in log_dirs]
     writer = Writer(out, command or f"sb3_t4.experiments.analysis.analyze({shown!r}, {str(out)!r})")
-    chosen = [preset] if isinstance(preset, str) else preset
-    runs = [run for run in load_runs(log_dirs) if chosen is None or run.record.get("preset") in chosen]
-    ctx = Context(log_dirs, runs, writer, reps, report=[f"# {title or 'Benchmark report'}", ""])
+    runs, unreadable = read_runs(log_dirs, preset)
+    ctx = Context(log_dirs, runs, writer, reps, report=[f"# {title or 'Benchmark report'}", ""], unreadable=unreadable)
     ctx.report += [f"- {line}" for line in writer.stamp_lines]
     if notes:
         ctx.report += ["", notes.strip()]
     ctx.result["runs"] = len(runs)
+    ctx.result["unreadable"] = [run.line for run in unreadable]
     if not runs:
         ctx.report += ["", f"No finished runs under {' or '.join(f'`{folder}`' for folder in log_dirs)}."]
+        unreadable_section(ctx)
         (out / "report.md").write_text("\n".join(ctx.report) + "\n")
         return ctx.result
+    ctx.expected_seeds = expected_seeds(runs)
     ctx.all_variants = ordered_variants(runs)
     ctx.variants = full_budget_variants(runs)
     ctx.labels = {run.variant: run.label for run in runs}
@@ -790,6 +868,7 @@ def analyze(
     ctx.colours = figures.colours(ctx.all_variants)
 
     runs_section(ctx)
+    unreadable_section(ctx)
     references_section(ctx, random_scores, random_episodes)
     for section in (
         published_section,
@@ -805,6 +884,9 @@ def analyze(
     for text in (final_returns_text, aggregates_text, probability_of_improvement_text, trace_text, cap_ablation_text):
         text(ctx)
     wall_time_section(ctx)
+    ctx.result["seeds"] = {
+        variant: {"used": len(seeds), "expected": ctx.expected_seeds[variant]} for variant, seeds in ctx.seeds_used.items()
+    }
     ctx.report += ["", "## Files", ""] + [f"- `{name}`" for name in [*writer.files, "report.md"]]
     (out / "report.md").write_text("\n".join(ctx.report) + "\n")
     return ctx.result
