@@ -135,7 +135,8 @@ def test_a_compact_buffer_keeps_a_next_observation_only_where_it_is_not_the_next
 
 def record(name: str, seed: int = 0) -> dict:
     """The identifying part of the record (``spec.json``, ``done.json``) of the run ``preset/NAME/Env-v0/seed_SEED``."""
-    return {"preset": "preset", "variant": name, "algo": "sac_t4", "env": "Env-v0", "seed": seed, "steps": 1000}
+    record = {"preset": "preset", "variant": name, "algo": "sac_t4", "env": "Env-v0", "seed": seed, "steps": 1000}
+    return dict(record, eval_freq=100, eval_episodes=1)
 
 
 def run_folder(log_dir, name, *, done=False, checkpoint=None, steps=0, seed=0):

@@ -1047,3 +1047,41 @@ def test_run_leaves_a_damaged_run_as_it_is_and_runs_the_rest(tmp_path, quick_log
     assert "runs 1/1 done (0 running, 0 failed)" in result.stdout and "Traceback" not in result.stderr
     assert json.loads((pending / DONE).read_text())["seed"] == 1
     assert {path: stat(path) for path in broken.rglob("*") if path.is_file()} == before
+
+
+@pytest.mark.parametrize(
+    "content, reason",
+    [
+        (b"", "is empty"),
+        (b"  \n", "is empty"),
+        (b"\xff\xfe{", "is not text"),
+        (b'{"preset": ', "is not valid JSON (Expecting value"),
+        (b"[1, 2]", "is not a run record (a JSON list, not an object)"),
+        (b'{"preset": "quick"}', "is not a run record (no variant, algo, env, seed, steps, eval_freq, eval_episodes)"),
+        ("seed", "is not a run record (seed is '0', not an integer)"),
+        ("steps", "is not a run record (steps is True, not an integer)"),
+        ("variant", "is not a run record (variant is '', not a name)"),
+    ],
+)
+def test_a_run_record_is_read_with_what_is_wrong_with_it(content, reason):
+    from sb3_t4.experiments.runner import parse_record
+
+    (spec,) = [spec for spec in quick_specs() if spec.variant.name == "sac" and spec.seed == 0]
+    record = dict(spec.record(), command="-m rl_zoo3.train", wall_time_s=1.0)
+    assert parse_record(json.dumps(record).encode()) == record
+    if isinstance(content, str):  # a record with one wrong value
+        content = json.dumps(dict(record, **{content: {"seed": "0", "steps": True, "variant": ""}[content]})).encode()
+    with pytest.raises(ValueError) as error:
+        parse_record(content)
+    assert str(error.value).startswith(reason)
+
+
+def test_load_runs_warns_about_each_run_it_leaves_out(tmp_path):
+    """A ``segments`` list in done.json that cannot be read leaves its run out, with a warning naming the file."""
+    fake_run(tmp_path, "a", "sac", "Hopper-v5", 0, returns_of(0.5 * RAMP, HOPPER))
+    folder = fake_run(tmp_path, "a", "sac", "Hopper-v5", 1, returns_of(0.5 * RAMP, HOPPER))
+    record = json.loads((folder / DONE).read_text())
+    (folder / DONE).write_text(json.dumps(dict(record, segments=[{"zoo": "Hopper-v5_1"}])))  # no "start"
+    with pytest.warns(UserWarning, match=f"{folder / DONE} lists segments that cannot be read \\(KeyError: 'start'\\)"):
+        (run,) = analysis.load_runs(tmp_path)
+    assert run.seed == 0

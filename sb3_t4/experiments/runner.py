@@ -79,7 +79,7 @@ DONE = "done.json"
 SPEC = "spec.json"
 #: The keys of a run record (``done.json``, ``spec.json``) that :func:`parse_record` requires: what places the run
 #: (:func:`run_path`) and what the analysis reads first.
-RECORD_KEYS = ("preset", "variant", "algo", "env", "seed", "steps")
+RECORD_KEYS = ("preset", "variant", "algo", "env", "seed", "steps", "eval_freq", "eval_episodes")
 
 
 def run_path(preset: str, variant: str, env: str, seed: int) -> PurePosixPath:
@@ -99,8 +99,8 @@ def run_path(preset: str, variant: str, env: str, seed: int) -> PurePosixPath:
 
 def parse_record(content: bytes | str) -> dict[str, Any]:
     """
-    A run record (the content of ``done.json`` or ``spec.json``): a JSON object with the :data:`RECORD_KEYS`, ``seed``
-    and ``steps`` integers.
+    A run record (the content of ``done.json`` or ``spec.json``): a JSON object with the :data:`RECORD_KEYS`, its
+    preset, variant, algo and env names and its seed and budget integers.
 
     :raises ValueError: saying what is wrong with it, as the end of a sentence that starts with the file's name
         (``is empty``, ``is not valid JSON (...)``, ``is not a run record (...)``)
@@ -120,7 +120,7 @@ def parse_record(content: bytes | str) -> dict[str, Any]:
     missing = [key for key in RECORD_KEYS if key not in record]
     if missing:
         raise ValueError(f"is not a run record (no {', '.join(missing)})")
-    for key in ("seed", "steps"):
+    for key in ("seed", "steps", "eval_freq", "eval_episodes"):
         if isinstance(record[key], bool) or not isinstance(record[key], int):
             raise ValueError(f"is not a run record ({key} is {record[key]!r}, not an integer)")
     for key in ("preset", "variant", "algo", "env"):

@@ -365,6 +365,9 @@ def read_runs(
             runs.append(_read_run(folder, record, read_scalars, problems))
         except _Unreadable as problem:
             unreadable.append(UnreadableRun(folder, f"{problem}: {_COPY_AGAIN}", record["preset"]))
+        except (KeyError, TypeError, ValueError) as error:  # the segments listed in done.json
+            problem = f"{done} lists segments that cannot be read ({_reason(error)}): {_COPY_AGAIN}"
+            unreadable.append(UnreadableRun(folder, problem, record["preset"]))
         else:
             unreadable += [UnreadableRun(folder, f"{p}: {_COPY_AGAIN}", record["preset"], True) for p in problems]
     return runs, unreadable
