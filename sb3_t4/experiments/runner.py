@@ -15,7 +15,9 @@ Layout under ``log_dir`` (one folder per run, keyed by preset, variant, env and 
 Resuming: a run folder with ``done.json`` is skipped (if its recorded spec matches); one without it (an interrupted
 or failed run) goes on from its last checkpoint when it has one of the same spec (budgets with ``checkpoint_freq``,
 :mod:`sb3_t4.experiments.checkpoints`; the zoo run folders of its later segments are ``<env>_2``, ...), and is
-otherwise deleted and restarted from scratch. Workers are plain subprocesses (``--n-jobs``), each with
+otherwise deleted and restarted from scratch. A folder whose record cannot be read (:func:`read_record`: a damaged
+``done.json`` or one of another spec, a damaged checkpoint or one without ``spec.json``) is neither: it is not started,
+and not deleted. Workers are plain subprocesses (``--n-jobs``), each with
 ``OMP_NUM_THREADS=1`` (and ``MKL_NUM_THREADS=1``): small MLPs run fastest on one thread, and several threads per
 process on a shared CPU slow training down by an order of magnitude.
 
@@ -38,13 +40,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, TextIO
 
 import yaml
 
-from sb3_t4.experiments.checkpoints import CHECKPOINT, read_checkpoint, read_segments, write_json
+from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, read_segments, write_json
 from sb3_t4.experiments.checkpoints import SEGMENTS as SEGMENTS_FILE
+from sb3_t4.experiments.errors import InputError
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
 from sb3_t4.operators import TRACE_ARGUMENTS
 from sb3_t4.reporting import hardware, versions
@@ -53,14 +56,19 @@ __all__ = [
     "Job",
     "RunResult",
     "RunSpec",
+    "RunState",
     "Segment",
     "baseline_config",
     "done_record",
     "execute_run",
+    "is_done",
     "is_zoo_baseline",
     "parent_death_kill",
+    "parse_record",
     "plan",
     "prepare_folder",
+    "read_record",
+    "run_path",
     "versions",
     "write_done",
 ]
@@ -69,6 +77,56 @@ __all__ = [
 TRACE_KEYS = (*(name for name, _, _ in TRACE_ARGUMENTS), "disagreement")
 DONE = "done.json"
 SPEC = "spec.json"
+#: The keys of a run record (``done.json``, ``spec.json``) that :func:`parse_record` requires: what places the run
+#: (:func:`run_path`) and what the analysis reads first.
+RECORD_KEYS = ("preset", "variant", "algo", "env", "seed", "steps", "eval_freq", "eval_episodes")
+
+
+def run_path(preset: str, variant: str, env: str, seed: int) -> PurePosixPath:
+    """
+    A run's folder relative to its log dir, ``<preset>/<variant>/<env>/seed_<seed>`` (an env id such as
+    ``ALE/Pong-v5`` is two folders).
+
+    :raises ValueError: a name that is empty or holds ``.``, ``..`` or a backslash, whose folder could be the log dir,
+        one of its parents or another run's folder
+    """
+    for name in (preset, variant, env):
+        parts = str(name).split("/")
+        if any(part in ("", ".", "..") or "\\" in part for part in parts):
+            raise ValueError(f"a run folder's names must be plain folder names, got {name!r} (in {preset}/{variant}/{env})")
+    return PurePosixPath(preset, variant, env, f"seed_{int(seed)}")
+
+
+def parse_record(content: bytes | str) -> dict[str, Any]:
+    """
+    A run record (the content of ``done.json`` or ``spec.json``): a JSON object with the :data:`RECORD_KEYS`, its
+    preset, variant, algo and env names and its seed and budget integers.
+
+    :raises ValueError: saying what is wrong with it, as the end of a sentence that starts with the file's name
+        (``is empty``, ``is not valid JSON (...)``, ``is not a run record (...)``)
+    """
+    try:
+        text = content.decode() if isinstance(content, bytes) else content
+    except UnicodeDecodeError as error:
+        raise ValueError(f"is not text ({error.reason} at byte {error.start})") from None
+    if not text.strip():
+        raise ValueError("is empty")
+    try:
+        record = json.loads(text)
+    except ValueError as error:
+        raise ValueError(f"is not valid JSON ({error})") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"is not a run record (a JSON {type(record).__name__}, not an object)")
+    missing = [key for key in RECORD_KEYS if key not in record]
+    if missing:
+        raise ValueError(f"is not a run record (no {', '.join(missing)})")
+    for key in ("seed", "steps", "eval_freq", "eval_episodes"):
+        if isinstance(record[key], bool) or not isinstance(record[key], int):
+            raise ValueError(f"is not a run record ({key} is {record[key]!r}, not an integer)")
+    for key in ("preset", "variant", "algo", "env"):
+        if not isinstance(record[key], str) or not record[key]:
+            raise ValueError(f"is not a run record ({key} is {record[key]!r}, not a name)")
+    return record
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +143,8 @@ class RunSpec:
         return self.budget.env
 
     def folder(self, log_dir: str | Path) -> Path:
-        return Path(log_dir) / self.preset / self.variant.name / self.env / f"seed_{self.seed}"
+        """The run's folder under ``log_dir`` (:func:`run_path`)."""
+        return Path(log_dir) / run_path(self.preset, self.variant.name, self.env, self.seed)
 
     def params(self) -> list[tuple[str, str]]:
         """``-params`` overrides: the env's, then the variant's (later keys win, as in RL Zoo)."""
@@ -200,19 +259,100 @@ def monitor_steps(folder: Path, spec: RunSpec) -> int:
         return start
 
 
+FINISHED, UNFINISHED, UNREADABLE = "finished", "unfinished", "unreadable"
+#: What to do about a run record that cannot be read (the end of :attr:`RunState.problem`).
+_COPY_AGAIN = "copy the run folder again from where it ran, or delete the folder to run the run again"
+
+
+@dataclasses.dataclass(frozen=True)
+class RunState:
+    """
+    What a run folder holds, as :func:`read_record` reads it (:attr:`state`):
+
+    - ``finished``: its ``done.json`` is a run record (of the spec, when one is given), in :attr:`record`;
+    - ``unfinished``: no ``done.json`` (nothing there, a run in progress, a leftover of a stopped or failed one, or a
+      checkpoint of another spec), which the runner goes on from its checkpoint or deletes and starts again;
+    - ``unreadable``: a ``done.json`` that cannot be read or is of another spec, or a checkpoint that cannot be read or
+      has no ``spec.json`` to tell which spec it is of; neither finished nor safe to delete. :attr:`problem` is one
+      line naming the file, what is wrong with it and what to do.
+    """
+
+    folder: Path
+    state: str
+    record: dict[str, Any] | None = None
+    problem: str = ""
+
+    @property
+    def finished(self) -> bool:
+        return self.state == FINISHED
+
+    @property
+    def unreadable(self) -> bool:
+        return self.state == UNREADABLE
+
+
+def read_record(folder: str | Path, spec: RunSpec | None = None) -> RunState:
+    """
+    The state of the run in ``folder`` (:class:`RunState`), from its ``done.json`` (:func:`parse_record`; with ``spec``,
+    compared with :meth:`RunSpec.record`) or, without one, its checkpoint and ``spec.json``. Reads only; never raises
+    for what the folder holds.
+    """
+    folder = Path(folder)
+    done = folder / DONE
+    if done.exists() or done.is_symlink():
+        try:
+            record = parse_record(done.read_bytes())
+        except OSError as error:
+            return RunState(folder, UNREADABLE, problem=f"{done} cannot be read ({error.strerror or error}): {_COPY_AGAIN}")
+        except ValueError as error:
+            return RunState(folder, UNREADABLE, problem=f"{done} {error}: {_COPY_AGAIN}")
+        if spec is not None and {key: record.get(key) for key in spec.record()} != spec.record():
+            return RunState(
+                folder,
+                UNREADABLE,
+                record,
+                f"{done} is a record of another spec ({record.get('steps')} steps, params {record.get('params')}, not "
+                f"{spec.budget.steps} steps, params {dict(spec.params())}): remove the run folder or use another --log-dir",
+            )
+        return RunState(folder, FINISHED, record)
+    latest = folder / CHECKPOINT / LATEST
+    if latest.exists() or latest.is_symlink():
+        from_scratch = "copy the run folder again from where it ran, or delete the folder to run the run from step 0"
+        try:
+            state = json.loads(latest.read_bytes())
+        except (OSError, ValueError) as error:
+            return RunState(folder, UNREADABLE, problem=f"{latest} cannot be read ({error}): {from_scratch}")
+        if checkpoint_state(state, lambda model: (latest.parent / model).is_file()) is None:
+            model = state.get("model") if isinstance(state, dict) else None
+            return RunState(
+                folder,
+                UNREADABLE,
+                problem=f"{latest} is not a complete checkpoint (an integer step and its model, {model}): {from_scratch}",
+            )
+        try:
+            parse_record((folder / SPEC).read_bytes())
+        except FileNotFoundError:
+            return RunState(
+                folder,
+                UNREADABLE,
+                problem=f"{folder / SPEC} is missing, so the checkpoint at step {state['steps']} is of no known spec: "
+                f"{from_scratch}",
+            )
+        except (OSError, ValueError) as error:
+            return RunState(folder, UNREADABLE, problem=f"{folder / SPEC} {error}: {from_scratch}")
+    return RunState(folder, UNFINISHED)
+
+
 def is_done(folder: Path, spec: RunSpec) -> bool:
-    path = folder / DONE
-    if not path.is_file():
-        return False
-    with open(path) as file:
-        record = json.load(file)
-    same = {key: record.get(key) for key in spec.record()} == spec.record()
-    if not same:
-        raise RuntimeError(
-            f"{folder} was finished with another spec ({record.get('steps')} steps, params {record.get('params')}); "
-            "remove it or use another --log-dir"
-        )
-    return True
+    """
+    Whether the run of ``spec`` in ``folder`` is finished (:func:`read_record`).
+
+    :raises InputError: its record cannot be read or is of another spec (the message names the file and what to do)
+    """
+    state = read_record(folder, spec)
+    if state.unreadable:
+        raise InputError(state.problem)
+    return state.finished
 
 
 def resumable(spec: RunSpec, folder: Path) -> dict[str, Any] | None:
