@@ -164,10 +164,10 @@ def test_iqm_median_mean_and_optimality_gap_by_hand():
     a = np.array([A_HOPPER, A_WALKER]).T  # [4 runs, 2 tasks]
     b = np.array([[B_HOPPER, B_WALKER]] * 4)
     stats = analysis.aggregate_scores({"a": a, "b": b}, reps=500)
-    # a: sorted 0, .1, .2, .3, .4, .5, 1, 2 -> IQM = mean(.2, .3, .4, .5); mean 4.5 / 8; gap = mean(max(1 - x, 0));
-    # rliable's median is the median of the per-task means (1.3 / 4 and 3.2 / 4)
+    # a: sorted 0, .1, .2, .3, .4, .5, 1, 2 -> IQM = mean(.2, .3, .4, .5); median of the pooled scores (.3 + .4) / 2;
+    # mean 4.5 / 8; gap = mean(max(1 - x, 0))
     assert stats["a"]["IQM"][0] == pytest.approx(0.35)
-    assert stats["a"]["Median"][0] == pytest.approx((0.325 + 0.8) / 2)
+    assert stats["a"]["Median"][0] == pytest.approx(0.35)
     assert stats["a"]["Mean"][0] == pytest.approx(0.5625)
     assert stats["a"]["Optimality gap"][0] == pytest.approx(4.5 / 8)
     for name, (point, low, high) in stats["a"].items():

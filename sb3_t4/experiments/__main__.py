@@ -75,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     analyze.add_argument(
         "--preset", nargs="+", help="only runs of these presets (default: every preset found), e.g. hopper hopper-ablation"
     )
-    analyze.add_argument("--reps", type=int, default=2000, help="bootstrap resamples for the CIs")
+    analyze.add_argument(
+        "--reps", type=int, default=2000, help="first Monte-Carlo bootstrap resamples, where the CIs cannot be exact"
+    )
     analyze.add_argument("--random-episodes", type=int, default=100, help="episodes of the uniform-random reference")
     analyze.add_argument("--title", default=None)
     analyze.add_argument("--notes", type=Path, help="a Markdown file inserted at the top of the report")

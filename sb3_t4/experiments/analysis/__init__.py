@@ -1,8 +1,9 @@
 """
 Analysis of benchmark logs (any subset of finished runs): learning curves against steps and wall-clock time,
-normalised scores, IQM with stratified-bootstrap CIs (rliable), optimality gap, probability of improvement, AUC and
-early-budget scores, T4's truncation length and disagreement over training, the cap-length ablation and every run's
-wall time; written as ``report.md``, one CSV per table or figure and PNGs (each figure drawn from the CSV beside it).
+normalised scores, IQM, median, mean and optimality gap with stratified-bootstrap CIs (exact where the resamples can
+be enumerated, :mod:`.scores`), probability of improvement, AUC and early-budget scores, T4's truncation length and
+disagreement over training, the cap-length ablation and every run's wall time; written as ``report.md``, one CSV per
+table or figure and PNGs (each figure drawn from the CSV beside it).
 
 Inputs, per finished run (a folder with ``done.json``, see :mod:`sb3_t4.experiments.runner`): RL Zoo's
 ``evaluations.npz`` (the evaluation returns), its saved ``config.yml`` (operator and cap length), its Monitor file
@@ -37,14 +38,20 @@ from sb3_t4.experiments.analysis.report import Context, analyze
 from sb3_t4.experiments.analysis.scores import (
     SCORES,
     STATISTICS,
+    Bootstrap,
+    aggregate_bootstraps,
     aggregate_scores,
     auc,
     bootstrap_mean_ci,
     early_budget,
     early_score,
+    improvement_bootstraps,
+    iqm_curve_bootstrap,
+    pooled_median,
     probability_of_improvement,
     run_scores,
     score_matrix,
+    stratified_bootstrap,
     stratified_bootstrap_ci,
 )
 
@@ -52,22 +59,28 @@ __all__ = [
     "SCORES",
     "STATISTICS",
     "TRACE_TAGS",
+    "Bootstrap",
     "Context",
     "DuplicateRunError",
     "Run",
     "UnreadableRun",
+    "aggregate_bootstraps",
     "aggregate_scores",
     "analyze",
     "auc",
     "bootstrap_mean_ci",
     "early_budget",
     "early_score",
+    "improvement_bootstraps",
+    "iqm_curve_bootstrap",
     "load_runs",
     "ordered_variants",
+    "pooled_median",
     "probability_of_improvement",
     "read_runs",
     "run_scores",
     "score_matrix",
+    "stratified_bootstrap",
     "stratified_bootstrap_ci",
     "wall_clock",
 ]

@@ -91,9 +91,13 @@ class Context:
     table: dict[tuple[str, str, int], dict[str, float]] = dataclasses.field(default_factory=dict)
     score_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     aggregates: dict[str, dict[str, dict[str, tuple[float, float, float]]]] = dataclasses.field(default_factory=dict)
+    #: score -> variant -> the bootstrap of its aggregates (:func:`~sb3_t4.experiments.analysis.scores.aggregate_bootstraps`)
+    aggregate_bootstraps: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     matrices: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
     seeds_used: dict[str, list[int]] = dataclasses.field(default_factory=dict)
     poi_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    #: the bootstraps of the probabilities of improvement, in the order of ``poi_rows``
+    poi_bootstraps: list[Any] = dataclasses.field(default_factory=list)
     trace_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     ablation_rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     #: the finished runs left out (or read without their scalars) because a file of theirs cannot be read

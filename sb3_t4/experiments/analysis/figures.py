@@ -80,9 +80,8 @@ def aggregates_figure(ctx: Context) -> None:
             ax = axes[row][col]
             for i, variant in enumerate(names):
                 point, low, high = ctx.aggregates[score][variant][statistic]
-                ax.errorbar(
-                    point, i, xerr=[[point - low], [high - point]], fmt="o", color=ctx.colours[variant], capsize=3, lw=2
-                )
+                xerr = [[max(point - low, 0.0)], [max(high - point, 0.0)]]
+                ax.errorbar(point, i, xerr=xerr, fmt="o", color=ctx.colours[variant], capsize=3, lw=2)
             ax.margins(x=0.15, y=0.1)
             ax.set_yticks(range(len(names)))
             ax.set_yticklabels([ctx.labels[v] for v in names] if col == 0 else [], fontsize=7)
@@ -127,7 +126,7 @@ def probability_of_improvement_figure(ctx: Context) -> None:
         rows = [row for row in ctx.poi_rows if row["score"] == score]
         for i, row in enumerate(rows):
             point = row["p_x_better"]
-            xerr = [[point - row["ci_low"]], [row["ci_high"] - point]]
+            xerr = [[max(point - row["ci_low"], 0.0)], [max(row["ci_high"] - point, 0.0)]]
             ax.errorbar(point, i, xerr=xerr, fmt="o", color=ctx.colours[row["x"]], capsize=3, lw=2)
         ax.axvline(0.5, color="0.5", ls="--")
         ax.set_xlim(-0.02, 1.02)

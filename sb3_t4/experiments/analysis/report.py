@@ -4,7 +4,8 @@ a :class:`Context`; each section computes its numbers (:mod:`.scores`), writes t
 (:mod:`.figures`) and adds its text to ``report.md``.
 
 Sections: the runs found, the reference scores, per-run scores, learning curves against environment steps and
-against wall-clock time, aggregates over tasks (IQM, median, mean, optimality gap with stratified-bootstrap CIs), the
+against wall-clock time, aggregates over tasks (IQM, median, mean, optimality gap with stratified-bootstrap CIs,
+exact where every resample can be enumerated: :mod:`.scores`), the
 IQM over training, the probability of improvement of T4 over each baseline, the truncation length and disagreement
 over training, the cap-length ablation and every run's wall time.
 """
@@ -31,15 +32,17 @@ from sb3_t4.experiments.analysis.loading import (
     read_runs,
 )
 from sb3_t4.experiments.analysis.scores import (
+    MC_ERROR,
     SCORES,
     STATISTICS,
-    aggregate_scores,
+    Bootstrap,
+    aggregate_bootstraps,
     bootstrap_mean_ci,
     early_budget,
-    probability_of_improvement,
+    improvement_bootstraps,
+    iqm_curve_bootstrap,
     run_scores,
     score_matrix,
-    stratified_bootstrap_ci,
 )
 from sb3_t4.experiments.references import measure_random, published_for, reference_for
 from sb3_t4.reporting import markdown_table
@@ -50,6 +53,31 @@ __all__ = ["analyze"]
 def _ci(name: str, point: float, low: float, high: float) -> dict[str, float]:
     """A point estimate and its CI as CSV columns: ``name``, ``ci_low``, ``ci_high``."""
     return {name: point, "ci_low": low, "ci_high": high}
+
+
+def _method(boot: Bootstrap) -> dict[str, Any]:
+    """How an interval was computed, as CSV columns: ``ci_method`` (exact or monte-carlo), ``resamples``, ``mc_error``."""
+    return {"ci_method": boot.method, "resamples": boot.resamples, "mc_error": boot.error}
+
+
+def methods_text(boots: Sequence[Bootstrap]) -> str:
+    """The bootstraps of a table in one sentence: exact ones with their resamples, Monte-Carlo ones with theirs."""
+    exact = sorted({boot.resamples for boot in boots if boot.exact})
+    drawn = [boot for boot in boots if not boot.exact]
+    parts = []
+    if exact:
+        counts = " or ".join(f"{count:,}" for count in exact)
+        parts.append(
+            f"exact: every distinct resample is enumerated with its probability ({counts} per interval) and the "
+            "bounds are the 2.5% and 97.5% quantiles of that distribution (inverse CDF)"
+        )
+    if drawn:
+        parts.append(
+            f"Monte Carlo: {min(b.resamples for b in drawn):,} to {max(b.resamples for b in drawn):,} seeded resamples "
+            f"per interval, drawn until each bound's Monte-Carlo error is at most {MC_ERROR} (largest error "
+            f"{max(b.error for b in drawn):.4f}; `mc_error` in the CSV)"
+        )
+    return "Intervals " + "; ".join(parts) + " (`ci_method` and `resamples` in the CSV)." if parts else ""
 
 
 def _fmt(point: float, low: float | None = None, high: float | None = None, digits: int = 2) -> str:
@@ -354,7 +382,12 @@ def aggregates_section(ctx: Context) -> None:
                 score_dict[variant] = matrix
                 ctx.seeds_used[variant] = seeds
         ctx.matrices[score] = score_dict
-        ctx.aggregates[score] = aggregate_scores(score_dict, reps=ctx.reps) if score_dict else {}
+        boots = aggregate_bootstraps(score_dict, reps=ctx.reps) if score_dict else {}
+        ctx.aggregate_bootstraps[score] = boots
+        ctx.aggregates[score] = {
+            variant: {name: (float(b.point[i]), float(b.low[i]), float(b.high[i])) for i, name in enumerate(STATISTICS)}
+            for variant, b in boots.items()
+        }
         for variant, stats in ctx.aggregates[score].items():
             for name, (point, low, high) in stats.items():
                 rows.append(
@@ -367,6 +400,7 @@ def aggregates_section(ctx: Context) -> None:
                         "ci_high": high,
                         "n_runs": len(ctx.seeds_used[variant]),
                         "n_tasks": len(ctx.norm_envs),
+                        **_method(boots[variant]),
                     }
                 )
     ctx.writer.csv("aggregates.csv", rows)
@@ -390,8 +424,6 @@ def iqm_curve_section(ctx: Context) -> None:
     """IQM of the normalised returns over training, on the fractions of the budget (Figure 4 style)."""
     if not ctx.seeds_used:
         return
-    from rliable import metrics
-
     fractions = _common_fractions([run for run in ctx.runs if run.variant in ctx.seeds_used], ctx.norm_envs)
     rows = []
     for variant, seeds in ctx.seeds_used.items():
@@ -403,11 +435,8 @@ def iqm_curve_section(ctx: Context) -> None:
                 per_env.append(np.interp(fractions, run.timesteps / float(run.record["steps"]), ctx.normalised(run)))
             per_seed.append(np.stack(per_env, axis=0))  # [n_tasks, n_points]
         scores = np.stack(per_seed, axis=0)  # [n_runs, n_tasks, n_points]
-
-        def iqm_over_time(x: np.ndarray) -> np.ndarray:
-            return np.array([metrics.aggregate_iqm(x[..., j]) for j in range(x.shape[-1])])
-
-        point, low, high = stratified_bootstrap_ci(iqm_over_time, scores, reps=max(ctx.reps // 4, 200))
+        boot = iqm_curve_bootstrap(scores, reps=ctx.reps)
+        point, low, high = boot.point, np.atleast_1d(boot.low), np.atleast_1d(boot.high)
         for j, fraction in enumerate(fractions):
             rows.append(
                 {
@@ -418,6 +447,7 @@ def iqm_curve_section(ctx: Context) -> None:
                     "ci_high": high[j],
                     "n_runs": scores.shape[0],
                     "n_tasks": len(ctx.norm_envs),
+                    **_method(boot),
                 }
             )
     ctx.writer.csv("iqm_curve.csv", rows)
@@ -461,7 +491,9 @@ def probability_of_improvement_section(ctx: Context) -> None:
     comparisons = {f"{x} > {y}": (x, y, kind) for x, y, kind in comparison_pairs(ctx)}
     for score in ("final", "auc", "early_50"):
         pairs = {key: (ctx.matrices[score][x], ctx.matrices[score][y]) for key, (x, y, _) in comparisons.items()}
-        for key, (point, low, high) in probability_of_improvement(pairs, reps=ctx.reps).items():
+        for key, boot in improvement_bootstraps(pairs, reps=ctx.reps).items():
+            point, low, high = boot.interval
+            ctx.poi_bootstraps.append(boot)
             ctx.result["poi"][f"{score}: {key}"] = (point, low, high)
             x, y = pairs[key]
             per_task = {
@@ -474,6 +506,7 @@ def probability_of_improvement_section(ctx: Context) -> None:
                 "n_x": len(ctx.seeds_used[x_name]),
                 "n_y": len(ctx.seeds_used[y_name]),
                 "interim": bool(interim(ctx, x_name, y_name)),
+                **_method(boot),
             }
             ctx.poi_rows.append({**row, **per_task, **seeds})
     if ctx.poi_rows:
@@ -694,15 +727,18 @@ def aggregates_text(ctx: Context) -> None:
     for env in ctx.norm_envs:
         sample = next(row for row in ctx.score_rows if row["env"] == env and row["variant"] in ctx.variants)
         early[env] = (sample["early_25_step"], sample["early_50_step"])
+    boots = [boot for by_variant in ctx.aggregate_bootstraps.values() for boot in by_variant.values()]
     ctx.report += [
         "",
-        "## Aggregates over tasks (normalised; rliable's metrics, 95% stratified-bootstrap CIs)",
+        "## Aggregates over tasks (normalised; 95% stratified-bootstrap CIs)",
         "",
         f"Tasks: {', '.join(ctx.norm_envs)}; runs per variant: the seeds finished on every task "
         "(n below). Scores: `final` = last evaluation; `auc` = normalised area under the learning curve; "
         "`early_25`/`early_50` = evaluation at "
         + ", ".join(f"{env} {a}/{b} steps" for env, (a, b) in early.items())
-        + ". Optimality gap: mean shortfall below 1 (lower is better).",
+        + ". IQM: the mean of the middle half of the scores, runs and tasks pooled (rliable's); Median: the median "
+        "of the pooled scores (runs x tasks), as the IQM pools them; Optimality gap: mean shortfall below 1 (lower is "
+        "better). A resample draws each task's runs with replacement. " + methods_text(boots),
         "",
     ]
     for score in SCORES:
@@ -743,7 +779,9 @@ def probability_of_improvement_text(ctx: Context) -> None:
             "P(X > Y): probability that a random run of X scores above a random run of Y on a random task "
             "(Mann-Whitney, averaged over tasks); 0.5 = no difference. A CI that contains 0.5 means the runs "
             "cannot tell the two apart. The per-task columns are the point estimates on each task alone: a 0.5 "
-            "overall can be a win on one task and a loss on the other.",
+            "overall can be a win on one task and a loss on the other. A resample draws X's and Y's runs of each "
+            "task with replacement, independently. "
+            + methods_text([boot for row, boot in zip(ctx.poi_rows, ctx.poi_bootstraps, strict=True) if row["kind"] == kind]),
             "",
         ]
         if kind == "chunks":
@@ -839,6 +877,8 @@ def analyze(
     its aggregates and comparisons marked interim.
 
     :param preset: only runs of this preset (or of these presets; e.g. a cap ablation with its main runs)
+    :param reps: the Monte-Carlo resamples drawn first for an interval whose bootstrap cannot be enumerated (more are
+        drawn until its bounds are stable, :mod:`.scores`); exact intervals do not depend on it
     :param random_scores: random returns of tasks outside Table 4 (default: measured, ``random_episodes`` episodes)
     :param notes: Markdown inserted after the stamp (e.g. a reading of the numbers)
     :return: the numbers of the report (``{"aggregates", "poi", "scores", "references", "ablation", "seeds",
