@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -224,3 +225,34 @@ def test_monte_carlo_intervals_are_seeded_and_leave_numpys_global_generator_alon
     assert np.array_equal(np.random.get_state()[1], before)
     assert analysis.stratified_bootstrap(np.mean, scores, seed=7) == first
     assert analysis.stratified_bootstrap(np.mean, scores, seed=8).interval != first.interval
+
+
+REPORTS = ["quick", "hopper", "hopper-chunks", "sparse", "sparse/catch", "sparse/catch40k", "walker"]
+
+
+@pytest.mark.parametrize("report", REPORTS)
+def test_committed_reports_hold_the_exact_intervals_of_their_per_run_scores(report):
+    """Every committed aggregate and probability of improvement is the exact interval of the report's ``scores.csv``."""
+    import pandas as pd
+
+    folder = Path(__file__).resolve().parents[1] / "benchmarks" / report
+    scores = pd.read_csv(folder / "scores.csv", comment="#")
+    aggregates = pd.read_csv(folder / "aggregates.csv", comment="#")
+    poi = pd.read_csv(folder / "probability_of_improvement.csv", comment="#")
+    envs = sorted(set(scores.env))
+
+    def matrix(variant: str, score: str) -> np.ndarray:
+        rows = scores[scores.variant == variant].pivot(index="seed", columns="env", values=score)
+        return rows.dropna()[[env for env in envs if env in rows.columns]].to_numpy(dtype=float)
+
+    assert set(aggregates.ci_method) == set(poi.ci_method) == {"exact"}
+    for (score, variant), rows in aggregates.groupby(["score", "variant"]):
+        boot = analysis.aggregate_bootstraps({variant: matrix(variant, score)})[variant]
+        for i, statistic in enumerate(bootstrap.STATISTICS):
+            row = rows[rows.statistic == statistic].iloc[0]
+            found = (boot.point[i], boot.low[i], boot.high[i])
+            assert found == pytest.approx((row.point, row.ci_low, row.ci_high), rel=1e-6, abs=1e-7), (variant, statistic)
+            assert row.resamples == boot.resamples
+    for row in poi.itertuples():
+        boot = analysis.improvement_bootstraps({"p": (matrix(row.x, row.score), matrix(row.y, row.score))})["p"]
+        assert boot.interval == pytest.approx((row.p_x_better, row.ci_low, row.ci_high), rel=1e-6, abs=1e-7), row

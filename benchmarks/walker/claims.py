@@ -17,11 +17,19 @@ finished ("How each claim will be read"), from the report that ``analyze`` wrote
   times per machine, from ``wall_times.csv``.
 
 A reading made on fewer seeds than the preset's (runs still going) is marked interim, with the fewest seeds it used.
+
+Beside ``claims.md``, ``claims.csv`` holds every reading in machine-readable form, one row per id (what the README's,
+the notes' and the docs' claim sentences cite, ``tests/test_claims.py``): ``<score>:<x>><y>`` for a probability of
+improvement P(X > Y) (reading ``better`` when its CI lies above 0.5, ``worse`` below, ``undecided`` otherwise) and
+``<claim>:<subject>`` for a claim read by its rule (``supported``, ``contradicted``, ``undecided``): ``strong`` and
+``faster`` per T4 variant, ``underperform`` per non-conservative method, ``contracts`` per T4 variant (value: the
+change of the mean truncation length; low and high: its first and last interval means) and ``backbone`` per score.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import shlex
 import sys
 from pathlib import Path
@@ -44,6 +52,35 @@ def reading(low: float, high: float) -> str:
     return "supported" if low > 0.5 else "contradicted" if high < 0.5 else "undecided"
 
 
+def comparison(low: float, high: float) -> str:
+    """P(X > Y) read on its own: ``better`` when its CI lies above 0.5, ``worse`` below, ``undecided`` otherwise."""
+    return {"supported": "better", "contradicted": "worse", "undecided": "undecided"}[reading(low, high)]
+
+
+class Readings:
+    """The rows of ``claims.csv``: ``id -> (statement, reading, value, low, high, seeds)``."""
+
+    COLUMNS = ("id", "statement", "reading", "value", "low", "high", "seeds")
+
+    def __init__(self) -> None:
+        self.rows: dict[str, dict[str, object]] = {}
+
+    def add(self, key: str, statement: str, reading: str, value: float, low: float, high: float, seeds: str) -> None:
+        row = {"id": key, "statement": statement, "reading": reading, "value": value, "low": low, "high": high}
+        self.rows[key] = {**row, "seeds": seeds}
+
+    def pair(self, score: str, x: str, y: str, point: float, low: float, high: float, seeds: str) -> None:
+        self.add(f"{score}:{x}>{y}", f"P({x} > {y}), {score} score", comparison(low, high), point, low, high, seeds)
+
+    def write(self, path: Path, command: str) -> None:
+        with open(path, "w", newline="") as file:
+            file.write(f"# command: {command}\n")
+            writer = csv.DictWriter(file, fieldnames=self.COLUMNS)
+            writer.writeheader()
+            for row in self.rows.values():
+                writer.writerow({k: ("" if v != v else f"{v:.6g}") if isinstance(v, float) else v for k, v in row.items()})
+
+
 def interval_mean(steps: np.ndarray, values: np.ndarray, low: int, high: int) -> float:
     """The mean of the values logged at steps in ``(low, high]``."""
     inside = (steps > low) & (steps <= high)
@@ -62,6 +99,10 @@ class Seeds:
     def __init__(self, found: dict[str, int], expected: int) -> None:
         self.found, self.expected = found, expected
 
+    def of(self, *variants: str) -> str:
+        """The seeds of each variant, e.g. ``5, 5``."""
+        return ", ".join(str(self.found.get(variant, 0)) for variant in variants)
+
     def mark(self, *variants: str) -> str:
         fewest = min(self.found.get(variant, 0) for variant in variants)
         return f" (interim: {fewest} of {self.expected} seeds)" if fewest < self.expected else ""
@@ -71,7 +112,7 @@ def _p(row: pd.Series) -> str:
     return f"{row.p_x_better:.2f} [{row.ci_low:.2f}, {row.ci_high:.2f}]"
 
 
-def t4_claims(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> None:
+def t4_claims(poi: pd.DataFrame, seeds: Seeds, lines: list[str], readings: Readings) -> None:
     """Strong final performance and faster convergence, per T4 variant, against each SAC baseline."""
     for score, claim in (("final", "consistently achieves strong performance"), ("auc", "converges faster")):
         lines += [
@@ -84,14 +125,15 @@ def t4_claims(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> None:
             rows = poi[(poi.score == score) & (poi.x == t4) & poi.y.isin(BASELINES)].set_index("y")
             if len(rows) < len(BASELINES):
                 continue
-            readings = [reading(rows.loc[base].ci_low, rows.loc[base].ci_high) for base in BASELINES]
-            overall = (
-                "contradicted"
-                if "contradicted" in readings
-                else "supported"
-                if set(readings) == {"supported"}
-                else "undecided"
-            )
+            each = [reading(rows.loc[base].ci_low, rows.loc[base].ci_high) for base in BASELINES]
+            overall = "contradicted" if "contradicted" in each else "supported" if set(each) == {"supported"} else "undecided"
+            for base in BASELINES:
+                row = rows.loc[base]
+                readings.pair(score, t4, base, row.p_x_better, row.ci_low, row.ci_high, seeds.of(t4, base))
+            name = "strong" if score == "final" else "faster"
+            statement = f'"SAC-T4 {claim}" ({score}) for {t4}, against {", ".join(BASELINES)} (the pairs\' rows)'
+            nan = float("nan")
+            readings.add(f"{name}:{t4}", statement, overall, nan, nan, nan, seeds.of(t4, *BASELINES))
             lines.append(
                 f"| {t4} | "
                 + " | ".join(_p(rows.loc[base]) for base in BASELINES)
@@ -108,10 +150,13 @@ def t4_claims(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> None:
         rows = poi[(poi.score == "early_50") & (poi.x == t4) & poi.y.isin(BASELINES)].set_index("y")
         if len(rows) == len(BASELINES):
             lines.append(f"| {t4} | " + " | ".join(_p(rows.loc[base]) for base in BASELINES) + " |")
+            for base in BASELINES:
+                row = rows.loc[base]
+                readings.pair("early_50", t4, base, row.p_x_better, row.ci_low, row.ci_high, seeds.of(t4, base))
     lines.append("")
 
 
-def backbone_claim(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> bool:
+def backbone_claim(poi: pd.DataFrame, seeds: Seeds, lines: list[str], readings: Readings) -> bool:
     """TQC-T4 against one-step TQC, on the final score and the AUC; False when the report does not compare them."""
     rows = poi[(poi.x == "tqc_t4") & (poi.y == "tqc")].set_index("score")
     if rows.empty:
@@ -125,6 +170,13 @@ def backbone_claim(poi: pd.DataFrame, seeds: Seeds, lines: list[str]) -> bool:
     for score in ("final", "auc", "early_50"):
         if score in rows.index:
             row = rows.loc[score]
+            readings.pair(score, "tqc_t4", "tqc", row.p_x_better, row.ci_low, row.ci_high, seeds.of("tqc_t4", "tqc"))
+            if score != "early_50":
+                statement = f'"T4 helps on another backbone" (TQC-T4 against TQC, {score}): P(TQC-T4 > TQC)'
+                claim = reading(row.ci_low, row.ci_high)
+                readings.add(
+                    f"backbone:{score}", statement, claim, row.p_x_better, row.ci_low, row.ci_high, seeds.of("tqc", "tqc_t4")
+                )
             lines.append(
                 f"| {score} | {_p(row)} | "
                 + (
@@ -162,7 +214,7 @@ def backbone_wall_clock(walls: pd.DataFrame, lines: list[str]) -> None:
     ]
 
 
-def non_conservative_claim(scores: pd.DataFrame, reps: int, seeds: Seeds, lines: list[str]) -> None:
+def non_conservative_claim(scores: pd.DataFrame, reps: int, seeds: Seeds, lines: list[str], readings: Readings) -> None:
     """SAC-PQL and SB3's n_steps=5 against one-step SAC, final score: the claim is that they underperform it."""
     envs = sorted(scores.env.unique())
 
@@ -184,6 +236,9 @@ def non_conservative_claim(scores: pd.DataFrame, reps: int, seeds: Seeds, lines:
         method = name.split(" > ")[0]
         # The claim is that the method is worse: supported when P(method > SAC) lies below 0.5.
         claim = "supported" if high < 0.5 else "contradicted" if low > 0.5 else "undecided"
+        readings.pair("final", method, "sac", point, low, high, seeds.of(method, "sac"))
+        statement = f'"Non-conservative methods ... underperform one-step SAC" for {method}: P({method} > sac), final'
+        readings.add(f"underperform:{method}", statement, claim, point, low, high, seeds.of(method, "sac"))
         lines.append(
             f"| {method} | {len(pairs[name][0])} | {point:.2f} [{low:.2f}, {high:.2f}] | "
             f"**{claim}**{seeds.mark(method, 'sac')} |"
@@ -191,7 +246,9 @@ def non_conservative_claim(scores: pd.DataFrame, reps: int, seeds: Seeds, lines:
     lines.append("")
 
 
-def trace_claim(log_dirs: list[str], preset: str, warmup: int, window: int, seeds: Seeds, lines: list[str]) -> None:
+def trace_claim(
+    log_dirs: list[str], preset: str, warmup: int, window: int, seeds: Seeds, lines: list[str], readings: Readings
+) -> None:
     runs = [run for run in load_runs(log_dirs, preset=preset) if TAG in run.scalars and run.operator == "t4"]
     lines += [
         '### "The effective horizon contracts as the target policy aligns with the behavior policy"',
@@ -213,6 +270,8 @@ def trace_claim(log_dirs: list[str], preset: str, warmup: int, window: int, seed
         if len(mine) > 1:
             spread, sd_change = float(max(first.std(ddof=1), last.std(ddof=1))), float((last - first).std(ddof=1))
             claim = "supported" if change < -spread else "contradicted" if change > spread else "undecided"
+            statement = f'"The effective horizon contracts" for {variant}: value the change, low and high the first and last'
+            readings.add(f"contracts:{variant}", statement, claim, change, first.mean(), last.mean(), seeds.of(variant))
             claim = f"**{claim}**{seeds.mark(variant)}"
         else:
             spread, sd_change, claim = float("nan"), float("nan"), "**undecided** (one seed)"
@@ -236,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
 
+    command = "python benchmarks/walker/claims.py " + " ".join(shlex.quote(a) for a in argv)
     poi = _csv(args.report / "probability_of_improvement.csv")
     scores = _csv(args.report / "scores.csv")
     found = scores.groupby("variant").seed.nunique().to_dict()
@@ -243,21 +303,25 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# The claims of Figure 4, read by the rules of README.md",
         "",
-        "Command: `python benchmarks/walker/claims.py " + " ".join(shlex.quote(a) for a in argv) + "`",
+        f"Command: `{command}`",
         "",
         "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(found.items())) + ". A CI is the "
         "95% stratified-bootstrap interval; P(X > Y) > 0.5 favours X.",
         "",
     ]
-    t4_claims(poi, seeds, lines)
-    non_conservative_claim(scores, args.reps, seeds, lines)
-    trace_claim(args.log_dir, args.preset, args.warmup, args.window, seeds, lines)
-    if backbone_claim(poi, seeds, lines):
+    readings = Readings()
+    t4_claims(poi, seeds, lines, readings)
+    non_conservative_claim(scores, args.reps, seeds, lines, readings)
+    trace_claim(args.log_dir, args.preset, args.warmup, args.window, seeds, lines, readings)
+    if backbone_claim(poi, seeds, lines, readings):
         backbone_wall_clock(_csv(args.report / "wall_times.csv"), lines)
-    text = "\n".join(lines)
-    print(text)
+    if args.out:
+        lines += [f"Every reading above, by id: `{args.out.with_suffix('.csv').name}`.", ""]
+    text = "\n".join(lines).rstrip("\n") + "\n"
+    print(text, end="")
     if args.out:
         args.out.write_text(text)
+        readings.write(args.out.with_suffix(".csv"), command)
     return 0
 
 

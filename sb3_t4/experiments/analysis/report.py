@@ -478,17 +478,18 @@ def comparison_pairs(ctx: Context) -> list[tuple[str, str, str]]:
     return pairs
 
 
-def probability_of_improvement_section(ctx: Context) -> None:
+def probability_of_improvement_section(ctx: Context, pairs: Sequence[tuple[str, str, str]] | None = None) -> None:
     """
-    P(x > y) on the final, AUC and 50%-budget scores for each pair of :func:`comparison_pairs`: T4 against each
-    baseline of the same backbone, and a chunked variant against its independent twin.
+    P(x > y) on the final, AUC and 50%-budget scores for each pair of :func:`comparison_pairs` (or of ``pairs``,
+    ``(x, y, kind)``): T4 against each baseline of the same backbone, and a chunked variant against its independent
+    twin.
     """
     ctx.result["poi"] = {}
     if not ctx.matrices:
         return
     from rliable import metrics
 
-    comparisons = {f"{x} > {y}": (x, y, kind) for x, y, kind in comparison_pairs(ctx)}
+    comparisons = {f"{x} > {y}": (x, y, kind) for x, y, kind in (comparison_pairs(ctx) if pairs is None else pairs)}
     for score in ("final", "auc", "early_50"):
         pairs = {key: (ctx.matrices[score][x], ctx.matrices[score][y]) for key, (x, y, _) in comparisons.items()}
         for key, boot in improvement_bootstraps(pairs, reps=ctx.reps).items():
