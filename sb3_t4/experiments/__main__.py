@@ -24,7 +24,7 @@ from sb3_t4.experiments.backends import BackendError, add_backend_arguments, bac
 from sb3_t4.experiments.discrepancy import add_arguments as discrepancy_arguments
 from sb3_t4.experiments.discrepancy import main as run_discrepancy
 from sb3_t4.experiments.errors import InputError
-from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
+from sb3_t4.experiments.presets import PRESETS, get_preset
 
 
 def _param(text: str) -> tuple[str, str]:
@@ -106,23 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     command_line = "python -m sb3_t4.experiments " + " ".join(shlex.quote(arg) for arg in argv)
     if args.command == "list":
-        from sb3_t4.experiments.cost import measured_cost
+        from sb3_t4.experiments.cost import preset_lines
 
         for name, preset in PRESETS.items():
-            cost = estimate_cost(preset)
-            print(f"{name}: {cost['runs']} runs, {cost['env_steps']:.3g} env steps, ~{cost['core_hours']:.3g} CPU core-hours")
-            print(f"    {preset.description}")
-            found = measured_cost(preset, args.log_dir)
-            if found.finished or found.measured_runs:
-                print(
-                    f"    under {args.log_dir}: {found.finished}/{found.runs} finished "
-                    f"({found.done_core_hours:.2f} core-hours); left: {found.measured_core_hours:.2f} core-hours "
-                    f"at measured speeds ({found.measured_runs} runs) + "
-                    f"{found.assumed_core_hours:.2f} at speed.md's ({found.assumed_runs} runs), "
-                    f"~{found.wall_hours(args.workers):.2f} h with {args.workers} workers"
-                )
-            for problem in found.unreadable:
-                print(f"    cannot be read (counted as to do): {problem}")
+            print("\n".join(preset_lines(name, preset, args.log_dir, args.workers)))
         return 0
     if args.command == "run":
         from sb3_t4.experiments.grid import run_preset
