@@ -561,6 +561,27 @@ def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
     assert presets.estimate_cost(walker)["runs"] == 40
 
 
+def test_walker_td3_preset_is_the_walker_protocol_on_the_td3_backbone():
+    walker, td3 = presets.get_preset("walker"), presets.get_preset("walker-td3")
+    assert td3.envs == walker.envs and td3.seeds == walker.seeds and td3.n_runs == 25
+    assert [v.name for v in td3.variants] == ["td3", "td3_n5", "td3_pql", "td3_retrace", "td3_t4"]
+    assert td3.t4 == ("td3_t4",) and set(td3.baselines) == {"td3", "td3_n5", "td3_pql", "td3_retrace"}
+    commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(td3) if spec.seed == 0}
+    assert {name: command[command.index("--algo") + 1] for name, command in commands.items()} == {
+        "td3": "td3",
+        "td3_n5": "td3",
+        "td3_pql": "td3_pql",
+        "td3_retrace": "td3_retrace",
+        "td3_t4": "td3_t4",
+    }
+    assert "n_steps:5" in commands["td3_n5"] and "-conf" in commands["td3"]
+    assert "operator_kwargs:dict(disagreement='paper')" in commands["td3_t4"]
+    # the one-step baseline shares every backbone hyperparameter with the multi-step variants, exploration noise included
+    config = baseline_config("td3", "Walker2d-v5")["Walker2d-v5"]
+    assert config["noise_type"] == "normal" and config["noise_std"] == 0.1 and config["policy_delay"] == 2
+    assert config["target_policy_noise"] == 0.2 and config["target_noise_clip"] == 0.5 and "cap_length" not in config
+
+
 def test_hopper_chunks_preset_pairs_each_chunked_t4_with_its_independent_twin():
     chunks = presets.get_preset("hopper-chunks")
     (budget,) = chunks.envs
