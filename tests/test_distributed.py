@@ -12,9 +12,9 @@ local instance cannot: that a run holds its CPU until it ends, that the loss of 
 driver without the cluster's token stops with one line, and that the cluster page's commands (docs/guide/cluster.rst)
 make a cluster the driver joins.
 
-CI (``-m "not slow"``) runs the layout, retry, failure, progress-actor, refused-token, tuning and error tests; the
-interrupted drivers, the driver that starts its own Ray instance, tuning on Ray and the two-node clusters start more
-processes and are marked slow.
+CI (``-m "not slow"``) runs the layout, retry, failure, progress-actor, refused-token, tuning (two drivers on one study
+included) and error tests; the interrupted drivers, the drivers sharing a log dir, the driver that starts its own Ray
+instance, tuning on Ray and the two-node clusters start more processes and are marked slow.
 """
 
 from __future__ import annotations
@@ -572,6 +572,51 @@ def test_ray_local_instance_from_the_command_line(tmp_path, local_runs):
     assert_same_run(spec.folder(tmp_path / "logs"), spec_of(TINY, "sac").folder(local_runs), spec)
 
 
+@pytest.mark.slow
+def test_one_driver_per_log_dir_on_ray_and_a_killed_driver_leaves_it_to_the_next(tmp_path, ray_address):
+    """
+    Drivers on one shared log dir with the Ray backend: a second driver meets the first's lock and stops with one line
+    (exit status 2) while the first finishes (exit status 0); a driver killed with SIGKILL mid-run takes its run with it
+    (Ray ends the tasks of a driver that died, and the zoo dies with its task) and the next driver takes its lock over
+    and finishes the run from scratch.
+    """
+    log_dir = tmp_path / "logs"
+    args = [*CLI_RUN, "--log-dir", str(log_dir), "--backend", "ray", "--address", ray_address, "--shared-log-dir"]
+    folder = cli_spec().folder(log_dir)
+    first = driver(*args, cwd=tmp_path)
+    try:
+        zoo, _ = wait_for(lambda: started(folder, "sac"), "the first driver's run to train on a Ray worker")
+        with held([zoo]):  # the first cannot end while the second starts
+            second = ray_driver(args, ENV, tmp_path, timeout=180)
+        error = second.stderr.strip()
+        assert second.returncode == 2, second.stdout + second.stderr
+        assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+        assert f"{log_dir / 'quick'} is in use by another driver (host " in error and f"pid {first.pid}, since" in error
+        assert second.stdout == ""
+        output, _ = first.communicate(timeout=300)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert first.returncode == 0, output
+    assert "runs 1/1 done (0 running, 0 failed)" in output and (folder / DONE).is_file()
+
+    shutil.rmtree(log_dir)
+    killed = driver(*args, cwd=tmp_path)
+    try:
+        zoo, _ = wait_for(lambda: started(folder, "sac"), "the killed driver's run to train on a Ray worker")
+    finally:
+        killed.kill()
+        killed.communicate(timeout=30)
+    wait_for(lambda: not alive(zoo), "the killed driver's zoo process to end with its task", timeout=60)
+    assert not (folder / DONE).exists()
+    after = ray_driver(args, ENV, tmp_path, timeout=300)
+    assert after.returncode == 0, after.stdout + after.stderr
+    assert "took over the lock of a driver that has ended (host " in after.stdout
+    assert f"pid {killed.pid}, since" in after.stdout and "runs 1/1 done (0 running, 0 failed)" in after.stdout
+    assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1
+
+
 def progress_actors() -> set[int]:
     """The processes of this test process's progress actors (under its local Ray instance)."""
     table = process_table()
@@ -900,6 +945,62 @@ def test_tune_two_workers_share_one_journal_study_and_retrain(tmp_path):
     )
     assert config["learning_rate"] == pytest.approx(best.params["learning_rate"])
     assert config["lambda_"] == pytest.approx(best.params["lambda_"]) and config["learning_starts"] == 150
+
+
+def test_two_tune_drivers_on_one_study_keep_their_own_worker_folders(tmp_path):
+    """
+    Two ``tune`` drivers on one study at once (as when a search is spread over two machines): they share the study, so
+    both trials land in it, and each worker writes a folder of its own; a folder of the first driver is never reused.
+    """
+    args = ["tune", "--algo", "sac_t4", "--env", "Pendulum-v1", "--n-trials", "1", "--steps", "200"]
+    args += ["--eval-episodes", "1", "--params", "learning_starts:150", "--log-dir", "tune", "--progress-interval", "5"]
+    study_dir = tmp_path / "tune" / "sac_t4-Pendulum-v1"
+    first = driver(*args, "--seed", "1", cwd=tmp_path)
+    try:
+        wait_for(lambda: (study_dir / "worker_0" / "train.log").is_file(), "the first driver's worker", timeout=120)
+        second = driver(*args, "--seed", "5", cwd=tmp_path)
+        outputs = [process.communicate(timeout=300)[0] for process in (first, second)]
+    finally:
+        for process in (first, *([second] if "second" in locals() else [])):
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    assert first.returncode == 0 and second.returncode == 0, outputs
+    assert sorted(path.name for path in study_dir.iterdir() if path.is_dir()) == ["worker_0", "worker_1"]
+    for worker, seed in (("worker_0", 1), ("worker_1", 5)):
+        log = (study_dir / worker / "train.log").read_text()
+        assert log.count("$ ") == 1 and f"--seed {seed} " in log.splitlines()[0], log[:500]
+        assert len(list((study_dir / worker / "sac_t4").glob("report_Pendulum-v1_*.csv"))) == 1
+    from optuna.storages.journal import JournalFileBackend
+
+    study = optuna.load_study(
+        study_name="sac_t4-Pendulum-v1",
+        storage=optuna.storages.JournalStorage(JournalFileBackend(str(study_dir / "study.log"))),
+    )
+    assert sum(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials) == 2
+
+
+def test_worker_folders_claimed_at_once_are_distinct_and_never_an_earlier_one(tmp_path):
+    from sb3_t4.experiments.tune import claim_worker_folders
+
+    (tmp_path / "worker_1").mkdir(parents=True)
+    (tmp_path / "worker_1" / "train.log").write_text("an earlier driver's worker")
+    claims: list[list[Path]] = []
+    barrier = threading.Barrier(4)
+
+    def claim() -> None:
+        barrier.wait()
+        claims.append(claim_worker_folders(tmp_path, 3))
+
+    threads = [threading.Thread(target=claim) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=30)
+    folders = [folder for claimed in claims for folder in claimed]
+    assert len(claims) == 4 and len(folders) == len(set(folders)) == 12
+    assert tmp_path / "worker_1" not in folders and (tmp_path / "worker_1" / "train.log").read_text().startswith("an earlier")
+    assert sorted(int(folder.name.split("_")[1]) for folder in folders) == [0, *range(2, 13)]
 
 
 def test_tune_driver_outlives_a_study_storage_that_does_not_answer_for_a_while(tmp_path, capsys, monkeypatch):

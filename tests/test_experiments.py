@@ -10,11 +10,14 @@ Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import tarfile
+import threading
 import time
 from pathlib import Path
 
@@ -1106,3 +1109,295 @@ def test_load_runs_warns_about_each_run_it_leaves_out(tmp_path):
     with pytest.warns(UserWarning, match=f"{folder / DONE} lists segments that cannot be read \\(KeyError: 'start'\\)"):
         (run,) = analysis.load_runs(tmp_path)
     assert run.seed == 0
+
+
+# ---------------------------------------------------------------------------------- one driver per preset folder
+
+#: One tiny sac_t4 run through the command line (a few seconds of training); the log dir is the test's ``logs``.
+ONE_RUN = [
+    "run",
+    "--preset",
+    "quick",
+    "--variants",
+    "sac_t4",
+    "--envs",
+    "Pendulum-v1",
+    "--seeds",
+    "0",
+    "--steps",
+    "400",
+    "--eval-freq",
+    "200",
+    "--eval-episodes",
+    "1",
+    "--log-dir",
+    "logs",
+    "--progress-interval",
+    "1",
+    "--params",
+    "policy_kwargs:dict(net_arch=[16])",
+    "learning_starts:100",
+]
+ONE_FOLDER = Path("logs") / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
+
+
+def start_driver(args: list[str], cwd: Path) -> subprocess.Popen:
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    pipe = subprocess.PIPE
+    return subprocess.Popen(command, cwd=cwd, env=single_thread_env(), stdout=pipe, stderr=pipe, text=True)
+
+
+def zoo_child(parent: int) -> int | None:
+    """The pid of the live zoo process that ``parent`` started, once its run trains (its Monitor file exists)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            arguments = (entry / "cmdline").read_bytes().split(b"\0")
+            cwd = Path(os.readlink(entry / "cwd"))
+        except OSError:
+            continue
+        if int(fields[1]) == parent and fields[0] != "Z" and b"rl_zoo3.train" in arguments:
+            if list(cwd.glob("zoo/*/*_1/0.monitor.csv")):
+                return int(entry.name)
+    return None
+
+
+def poll_until(condition, what: str, timeout: float = 240.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def running(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_second_driver_on_a_running_grid_refuses_in_one_line_and_the_first_finishes(tmp_path):
+    """
+    The issue's case: a second ``run`` on the log dir of a running one. The second stops at once with one line naming
+    the first (host, pid, since when) and what to do, exit status 2, having changed nothing; the first finishes its run
+    with exit status 0. The first's zoo process is held (SIGSTOP) while the second runs, so that it cannot end first.
+    """
+    import platform
+
+    from sb3_t4.experiments.grid import DRIVER_LOCK
+
+    first = start_driver(ONE_RUN, tmp_path)
+    try:
+        zoo = poll_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train")
+        folder = tmp_path / ONE_FOLDER
+        before = {path: path.stat().st_mtime_ns for path in folder.rglob("*") if path.is_file()}
+        os.kill(zoo, signal.SIGSTOP)
+        try:
+            second = subprocess.run(
+                [sys.executable, "-m", "sb3_t4.experiments", *ONE_RUN],
+                cwd=tmp_path,
+                env=single_thread_env(),
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            after = {path: path.stat().st_mtime_ns for path in folder.rglob("*") if path.is_file()}
+        finally:
+            os.kill(zoo, signal.SIGCONT)
+        error = second.stderr.strip()
+        assert second.returncode == 2, second.stdout + second.stderr
+        assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+        holder = f"(host {platform.node()}, pid {first.pid}, since "
+        assert f"{Path('logs') / 'quick'} is in use by another driver {holder}" in error
+        assert "then run this command again (finished runs are kept), or use another --log-dir" in error
+        assert second.stdout == ""  # refused before it planned anything
+        assert after == before  # the first's run folder untouched
+        assert running(zoo)
+        output, errors = first.communicate(timeout=240)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert first.returncode == 0, output + errors
+    assert "runs 1/1 done (0 running, 0 failed)" in output
+    assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1
+    assert not (tmp_path / "logs" / "quick" / DRIVER_LOCK).exists()  # released at the end
+
+
+def test_a_driver_killed_with_sigkill_leaves_its_lock_to_the_next_one(tmp_path):
+    """A driver killed with SIGKILL mid-run: its zoo process dies with it (no run goes on writing into the folder), its
+    lock stays behind, and the next driver on this host takes it over at once, says so, and runs the grid to the end."""
+    from sb3_t4.experiments.grid import DRIVER_LOCK
+    from sb3_t4.experiments.locks import read_holder
+
+    first = start_driver(ONE_RUN, tmp_path)
+    try:
+        zoo = poll_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train")
+    finally:
+        first.kill()
+        first.communicate(timeout=30)
+    lock = tmp_path / "logs" / "quick" / DRIVER_LOCK
+    assert read_holder(lock).pid == first.pid  # left behind
+    poll_until(lambda: not running(zoo), "the killed driver's zoo process to die with it", timeout=30)
+    folder = tmp_path / ONE_FOLDER
+    assert not (folder / DONE).exists()
+
+    second = subprocess.run(
+        [sys.executable, "-m", "sb3_t4.experiments", *ONE_RUN],
+        cwd=tmp_path,
+        env=single_thread_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "took over the lock of a driver that has ended (host " in second.stdout
+    assert f", pid {first.pid}, since " in second.stdout
+    assert "1 runs, 0 finished before (skipped), 1 to run" in second.stdout and "runs 1/1 done" in second.stdout
+    assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1  # restarted cleanly
+    assert not lock.exists()
+
+
+def write_holder(path: Path, **fields) -> None:
+    """A lock file as another process would have left it: this process's identity with ``fields`` changed."""
+    from sb3_t4.experiments.locks import FolderLock
+
+    path.unlink(missing_ok=True)
+    with FolderLock(path) as mine:
+        content = json.loads(path.read_text())
+        assert mine.held
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**content, "token": "theirs", **fields}))
+
+
+def test_a_lock_is_refused_while_its_holder_lives_and_taken_over_once_it_is_gone(tmp_path):
+    """
+    Who holds a lock, by the rules of :mod:`sb3_t4.experiments.locks`: on this host, a live process (not a zombie, not
+    a reused pid); on another host, a heartbeat younger than ``stale_s``. A refusal names the holder; a lock of a dead
+    holder is taken over; a damaged lock file is left alone until it is old.
+    """
+    from sb3_t4.experiments.locks import FolderLock, LockHeld, read_holder
+
+    path = tmp_path / "logs" / "quick" / ".driver.lock"
+    held = FolderLock(path, what="driver", refused="wait", heartbeat_s=0.1).acquire()
+    beat = read_holder(path).heartbeat
+    with pytest.raises(LockHeld, match=rf"{path.parent} is in use by another driver \(host .+, pid {os.getpid()}, since "):
+        FolderLock(path, what="driver").acquire()
+    poll_until(lambda: read_holder(path).heartbeat > beat, "a heartbeat", timeout=10)
+    path.write_text(path.read_text().replace(held.holder.token, "another"))  # another process replaced it
+    poll_until(lambda: held.lost, "the holder to see that it lost its lock", timeout=10)
+    held.release()
+    assert path.read_text().count("another") == 1  # not its lock any more: left as it is
+    path.unlink()
+    FolderLock(path).acquire().release()
+    assert path.parent.is_dir()  # not created by that lock: kept
+    shutil.rmtree(tmp_path / "logs")
+    FolderLock(path).acquire().release()
+    assert not (tmp_path / "logs").exists()  # the folders a lock created, removed once empty
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    sleeper = subprocess.Popen(["sleep", "30"])
+    try:
+        cases = {
+            "ended": ({"pid": ended.pid}, True),
+            "reused pid": ({"pid": sleeper.pid}, True),  # alive, but not the process that took the lock
+            "alive": ({"pid": sleeper.pid, "process_start": None}, False),
+            "another host, beating": ({"host": "elsewhere", "heartbeat": time.time() - 10}, False),
+            "another host, silent": ({"host": "elsewhere", "heartbeat": time.time() - 400}, True),
+            "another boot, silent": ({"boot": "another", "heartbeat": time.time() - 400}, True),
+        }
+        for name, (fields, taken) in cases.items():
+            write_holder(path, **fields)
+            lock = FolderLock(path, stale_s=300)
+            if taken:
+                lock.acquire()
+                assert lock.took_over is not None and lock.took_over.token == "theirs", name
+                assert read_holder(path).token == lock.holder.token, name
+                lock.release()
+            else:
+                with pytest.raises(LockHeld) as refused:
+                    lock.acquire()
+                assert refused.value.holder.token == "theirs" and read_holder(path).token == "theirs", name
+                if "host" in fields:
+                    assert re.search(r"last heartbeat 1\d s ago\)", str(refused.value)), refused.value
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    poll_until(lambda: not running(zombie.pid), "the child to end", timeout=10)  # ended, not reaped: a zombie
+    write_holder(path, pid=zombie.pid, process_start=None)
+    with FolderLock(path) as lock:
+        assert lock.took_over.pid == zombie.pid
+    zombie.wait()
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("{not json")
+    with pytest.raises(LockHeld, match="is not a lock file this version reads: remove it if no process works in"):
+        FolderLock(path).acquire()
+    assert path.read_text() == "{not json"
+    old = time.time() - 400
+    os.utime(path, (old, old))
+    FolderLock(path).acquire().release()
+
+    # a waiting acquire gets the lock once its holder releases it
+    first = FolderLock(path).acquire()
+    threading.Timer(0.5, first.release).start()
+    second = FolderLock(path).acquire(wait_s=20, poll_s=0.1)
+    assert second.held and second.took_over is None
+    second.release()
+
+
+def test_a_finished_run_is_never_deleted_whatever_was_planned(tmp_path):
+    """
+    The deletion guard, independent of the locks: a run folder that holds ``done.json`` when it would be deleted is
+    kept, as it is, by every path that deletes (``prepare_folder``, the local backend, the Ray driver laying out a
+    worker's folder); the run counts as finished.
+    """
+    from sb3_t4.experiments.backends.core import KEPT
+    from sb3_t4.experiments.backends.local import LocalBackend
+    from sb3_t4.experiments.backends.ray_cluster import _pack, _unpack
+    from sb3_t4.experiments.runner import FinishedRunError, prepare_folder, remove_run_folder
+
+    (spec,) = plan(presets.get_preset("quick").select(variants=["sac_t4"], envs=["Pendulum-v1"], seeds=[0]))
+    folder = spec.folder(tmp_path)
+
+    def finished() -> dict[str, bytes]:
+        shutil.rmtree(folder, ignore_errors=True)
+        (folder / "checkpoint" / "step_200").mkdir(parents=True)
+        (folder / "checkpoint" / "step_200" / "model.zip").write_text("a model")
+        (folder / "checkpoint" / "latest.json").write_text(json.dumps({"steps": 200, "model": "step_200/model.zip"}))
+        (folder / "spec.json").write_text(json.dumps(spec.record()))
+        (folder / DONE).write_text(json.dumps(spec.record()))
+        return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+    content = finished()
+    for remove in (lambda: remove_run_folder(folder), lambda: prepare_folder(spec, folder)):
+        with pytest.raises(FinishedRunError, match=f"{folder} holds done.json: a finished run is never deleted"):
+            remove()
+        assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == content
+        assert not folder.with_name(folder.name + ".removing").exists()
+
+    backend = LocalBackend(1)  # planned as unfinished, finished by the time its turn comes
+    backend.open(tmp_path, {}, print)
+    backend.submit([spec])
+    (outcome,) = backend.poll()
+    assert outcome.ok and outcome.status == KEPT and not backend.jobs
+    assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == content
+
+    worker = tmp_path / "worker"
+    (worker / "zoo").mkdir(parents=True)
+    (worker / "train.log").write_text("another attempt")
+    with pytest.raises(FinishedRunError):
+        _unpack(_pack(worker), folder)
+    assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == content
+    assert not list(folder.parent.glob("*.incoming"))
+
+    (folder / DONE).unlink()  # an unfinished leftover: removed
+    _unpack(_pack(worker), folder)
+    assert (folder / "train.log").read_text() == "another attempt" and not (folder / "checkpoint").exists()

@@ -24,6 +24,7 @@ from sb3_t4.experiments.backends import BackendError, add_backend_arguments, bac
 from sb3_t4.experiments.discrepancy import add_arguments as discrepancy_arguments
 from sb3_t4.experiments.discrepancy import main as run_discrepancy
 from sb3_t4.experiments.errors import InputError
+from sb3_t4.experiments.locks import LockHeld
 from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
 
 
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                 dry_run=args.dry_run,
                 backend=backend,
             )
-        except (BackendError, InputError) as error:
+        except (BackendError, InputError, LockHeld) as error:
             print(f"{parser.prog} run: error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:

@@ -2,6 +2,9 @@
 The grid driver: every (variant, env, seed) of a preset not finished yet, run on a backend (:mod:`.backends`), with
 progress lines (runs done, env steps, elapsed and estimated time left). The runs themselves, their folders and their
 resumption are :mod:`.runner`'s.
+
+One driver per preset folder: the driver holds ``<log-dir>/<preset>/.driver.lock`` (:mod:`.locks`) from before it
+plans to its end, and a second driver on that folder stops with one line saying who holds it.
 """
 
 from __future__ import annotations
@@ -12,10 +15,23 @@ from pathlib import Path
 from typing import TextIO
 
 from sb3_t4.experiments.backends import Backend, LocalBackend
+from sb3_t4.experiments.locks import FolderLock
 from sb3_t4.experiments.presets import Preset
 from sb3_t4.experiments.runner import plan, read_record
 
-__all__ = ["run_preset"]
+__all__ = ["DRIVER_LOCK", "driver_lock", "run_preset"]
+
+#: The driver's lock file in its preset's folder.
+DRIVER_LOCK = ".driver.lock"
+
+
+def driver_lock(log_dir: str | Path, preset: str) -> FolderLock:
+    """The lock of the driver of ``preset`` in ``log_dir`` (not acquired)."""
+    return FolderLock(
+        Path(log_dir) / preset / DRIVER_LOCK,
+        what="driver",
+        refused="let it end, or stop it, then run this command again (finished runs are kept), or use another --log-dir",
+    )
 
 
 def _format_time(seconds: float) -> str:
@@ -46,10 +62,34 @@ def run_preset(
     :return: ``{"skipped": [...], "finished": [...], "failed": [...], "refused": [...]}`` (run folders; ``refused``: not
         started because their record cannot be read, :func:`~sb3_t4.experiments.runner.read_record`, each named in a
         line of ``stream``)
+    :raises ~sb3_t4.experiments.locks.LockHeld: another live driver holds the preset's folder (nothing was changed)
     """
     stream = stream or sys.stdout
     log_dir = Path(log_dir)
     backend = backend if backend is not None else LocalBackend(n_jobs)
+    lock = None if dry_run else driver_lock(log_dir, preset.name).acquire()
+    try:
+        return _run(preset, log_dir, progress_interval, stream, dry_run, extra_env, backend, lock)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run(
+    preset: Preset,
+    log_dir: Path,
+    progress_interval: float,
+    stream: TextIO,
+    dry_run: bool,
+    extra_env: dict[str, str] | None,
+    backend: Backend,
+    lock: FolderLock | None,
+) -> dict[str, list[str]]:
+    def say(text: str) -> None:
+        print(f"[benchmark] {text}", file=stream, flush=True)
+
+    if lock is not None and lock.took_over is not None:
+        say(f"took over the lock of a driver that has ended ({lock.took_over.describe()})")
     specs = plan(preset)
     result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": [], "refused": []}
     todo, problems = [], []
@@ -80,11 +120,9 @@ def run_preset(
     if not todo:
         return result
 
-    def say(text: str) -> None:
-        print(f"[benchmark] {text}", file=stream, flush=True)
-
     backend.open(log_dir, extra_env or {}, say)
     done_steps, start, last = 0, time.time(), 0.0
+    warned = False
     try:
         backend.submit(todo)
         while True:
@@ -95,6 +133,9 @@ def run_preset(
                     f"{outcome.spec.variant.name} {outcome.spec.env} seed {outcome.spec.seed}: {outcome.status} "
                     f"in {_format_time(outcome.seconds)}"
                 )
+            if lock is not None and lock.lost and not warned:
+                warned = True
+                say(f"warning: another process replaced this driver's lock {lock.path}; two drivers may now share it")
             n_done = len(result["finished"]) + len(result["failed"])
             now = time.time()
             if now - last >= progress_interval or n_done == len(todo):

@@ -17,9 +17,14 @@ or failed run) goes on from its last checkpoint when it has one of the same spec
 :mod:`sb3_t4.experiments.checkpoints`; the zoo run folders of its later segments are ``<env>_2``, ...), and is
 otherwise deleted and restarted from scratch. A folder whose record cannot be read (:func:`read_record`: a damaged
 ``done.json`` or one of another spec, a damaged checkpoint or one without ``spec.json``) is neither: it is not started,
-and not deleted. Workers are plain subprocesses (``--n-jobs``), each with
-``OMP_NUM_THREADS=1`` (and ``MKL_NUM_THREADS=1``): small MLPs run fastest on one thread, and several threads per
-process on a shared CPU slow training down by an order of magnitude.
+and not deleted. A folder is deleted only through :func:`remove_run_folder`, which looks for ``done.json`` at that
+moment, whatever was planned: a finished run is never deleted. Who may delete is a matter of locks
+(:mod:`sb3_t4.experiments.locks`): the grid driver holds its preset's folder, and a remote worker (:func:`execute_run`)
+holds the run folder it executes (:func:`run_lock`).
+
+Workers are plain subprocesses (``--n-jobs``), each with ``OMP_NUM_THREADS=1`` (and ``MKL_NUM_THREADS=1``): small
+MLPs run fastest on one thread, and several threads per process on a shared CPU slow training down by an order of
+magnitude.
 
 Where the runs execute is a backend (:mod:`sb3_t4.experiments.backends`, driven by
 :func:`sb3_t4.experiments.grid.run_preset`): this machine's process pool (the default), Ray tasks or a Slurm job array.
@@ -48,11 +53,13 @@ import yaml
 from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, read_segments, write_json
 from sb3_t4.experiments.checkpoints import SEGMENTS as SEGMENTS_FILE
 from sb3_t4.experiments.errors import InputError
+from sb3_t4.experiments.locks import STALE_S, FolderLock
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
 from sb3_t4.operators import TRACE_ARGUMENTS
 from sb3_t4.reporting import hardware, versions
 
 __all__ = [
+    "FinishedRunError",
     "Job",
     "RunResult",
     "RunSpec",
@@ -68,6 +75,8 @@ __all__ = [
     "plan",
     "prepare_folder",
     "read_record",
+    "remove_run_folder",
+    "run_lock",
     "run_path",
     "versions",
     "write_done",
@@ -369,18 +378,58 @@ def resumable(spec: RunSpec, folder: Path) -> dict[str, Any] | None:
     return state if started_for == spec.record() else None
 
 
+class FinishedRunError(RuntimeError):
+    """A run folder that was to be deleted holds ``done.json``: it is kept, and the run counts as finished."""
+
+
+def remove_run_folder(folder: Path) -> None:
+    """
+    Delete the unfinished run folder ``folder``, unless it holds ``done.json`` now (then :class:`FinishedRunError`,
+    and nothing changes). The folder is first renamed aside, and ``done.json`` looked for there: a ``done.json``
+    written by its path after that cannot land in the folder being deleted.
+    """
+    aside = folder.with_name(folder.name + ".removing")
+    if aside.exists():  # left by a removal that was stopped
+        if (aside / DONE).exists():
+            raise FinishedRunError(f"{aside} holds {DONE}: a finished run is never deleted (rename it back to {folder})")
+        shutil.rmtree(aside)
+    if (folder / DONE).exists():
+        raise FinishedRunError(f"{folder} holds {DONE}: a finished run is never deleted")
+    os.rename(folder, aside)
+    if (aside / DONE).exists():
+        try:
+            os.rename(aside, folder)
+        except OSError:
+            message = f"{aside} holds {DONE}: a finished run is never deleted (rename it back to {folder})"
+            raise FinishedRunError(message) from None
+        raise FinishedRunError(f"{folder} holds {DONE}: a finished run is never deleted")
+    shutil.rmtree(aside)
+
+
+def run_lock(folder: Path) -> FolderLock:
+    """The lock a worker holds on the run folder it executes: ``.<name>.lock`` beside it (kept when it is deleted)."""
+    return FolderLock(
+        folder.with_name(f".{folder.name}.lock"),
+        what="worker",
+        subject=folder,
+        refused="a run is executed by one worker at a time (a retry waits for the lost attempt's heartbeat to stop)",
+    )
+
+
 def prepare_folder(spec: RunSpec, folder: Path) -> dict[str, Any] | None:
     """
     The run folder for the next segment of ``spec``: kept as it is when it holds a checkpoint of ``spec`` to go on from
     (returned), otherwise emptied (a leftover of an interrupted or failed run is deleted) with ``spec.json`` and, for
     the zoo's own one-step algorithms, ``hyperparams.yml`` (None returned).
+
+    :raises FinishedRunError: the folder holds ``done.json`` (finished since the grid was planned): nothing changes
     """
     state = resumable(spec, folder) if folder.exists() else None
-    if state is not None:
+    if state is not None and not (folder / DONE).exists():
         (folder / SEGMENTS_FILE).unlink(missing_ok=True)  # the new segment writes the list again, from the checkpoint's
         return state
     if folder.exists():
-        shutil.rmtree(folder)
+        remove_run_folder(folder)
     folder.mkdir(parents=True)
     write_json(folder / SPEC, spec.record())
     if is_zoo_baseline(spec.variant.algo):
@@ -516,6 +565,8 @@ class RunResult:
     host: str
     #: the ``done.json`` content (None when the run failed)
     record: dict[str, Any] | None = None
+    #: the folder held ``done.json`` already (finished by another process since the grid was planned) and was kept
+    kept: bool = False
 
 
 def execute_run(
@@ -532,24 +583,35 @@ def execute_run(
     exception here (a cancellation, a signal) stops the zoo first; so does the death of this thread.
 
     :param report: called about every ``report_interval`` seconds with the run's env steps so far (the Monitor CSV)
-    :return: the exit status, whether the run succeeded, its wall time, the host and the ``done.json`` record
+    :return: the exit status, whether the run succeeded, its wall time, the host and the ``done.json`` record (for a
+        folder that was finished already: ``kept``)
+    :raises ~sb3_t4.experiments.locks.LockHeld: another worker still executes the run after the lost attempt's
+        heartbeat has had time to stop
     """
-    job = Job(spec, folder, extra_env or {}, die_with_parent=True)
-    last = time.time()
+    lock = run_lock(folder)
+    lock.acquire(wait_s=STALE_S + lock.heartbeat_s)
     try:
-        while job.process.poll() is None:
-            time.sleep(0.5)
-            if report is not None and time.time() - last >= report_interval:
-                last = time.time()
-                report(min(monitor_steps(folder, spec), spec.budget.steps))
-    except BaseException:
-        job.stop()
-        raise
-    ok = job.finish(write=write)
-    return RunResult(
-        returncode=int(job.process.returncode),
-        ok=ok,
-        wall_time_s=round(time.time() - job.start, 1),
-        host=platform.node(),
-        record=job.record,
-    )
+        try:
+            job = Job(spec, folder, extra_env or {}, die_with_parent=True)
+        except FinishedRunError:
+            return RunResult(0, True, 0.0, platform.node(), kept=True)
+        last = time.time()
+        try:
+            while job.process.poll() is None:
+                time.sleep(0.5)
+                if report is not None and time.time() - last >= report_interval:
+                    last = time.time()
+                    report(min(monitor_steps(folder, spec), spec.budget.steps))
+        except BaseException:
+            job.stop()
+            raise
+        ok = job.finish(write=write)
+        return RunResult(
+            returncode=int(job.process.returncode),
+            ok=ok,
+            wall_time_s=round(time.time() - job.start, 1),
+            host=platform.node(),
+            record=job.record,
+        )
+    finally:
+        lock.release()

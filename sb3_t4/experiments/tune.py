@@ -215,6 +215,28 @@ def retrain_command(
     return command
 
 
+def claim_worker_folders(log_dir: Path, count: int) -> list[Path]:
+    """
+    ``count`` new worker folders under the study's folder ``log_dir``: ``worker_<i>`` for the lowest ``i`` whose
+    folder does not exist, each created here. Drivers on one study share the study on purpose (its storage gives each
+    trial a number of its own, so that more drivers mean more workers on one search); what they must not share is a
+    worker folder, whose ``train.log`` and zoo report a worker writes. ``mkdir`` fails on a folder that exists, so two
+    drivers claiming at once get different folders, and a folder of an earlier driver is never reused or deleted.
+    """
+    log_dir.mkdir(parents=True, exist_ok=True)
+    folders: list[Path] = []
+    index = 0
+    while len(folders) < count:
+        folder = log_dir / f"worker_{index}"
+        try:
+            folder.mkdir()
+            folders.append(folder)
+        except FileExistsError:
+            pass
+        index += 1
+    return folders
+
+
 # ---------------------------------------------------------------------------------- the workers on each backend
 
 
@@ -440,7 +462,10 @@ def tune(args: argparse.Namespace, stream: Any = None) -> int:
         except ValueError as error:
             raise BackendError(str(error)) from None
     seeds = [args.seed + index for index in range(args.workers)]
-    runs = [(worker_arguments(args, storage, study_name, seed, conf), log_dir / f"worker_{i}") for i, seed in enumerate(seeds)]
+    folders = claim_worker_folders(log_dir, args.workers)
+    runs = [
+        (worker_arguments(args, storage, study_name, seed, conf), folder) for seed, folder in zip(seeds, folders, strict=True)
+    ]
     say(
         f"study {study_name} in {storage}: {_format_counts(_counts(study))} before; {args.workers} worker(s) x "
         f"{args.n_trials} trial(s) of {args.steps} steps on the {args.backend} backend, seeds {seeds[0]}..{seeds[-1]}, "

@@ -22,6 +22,7 @@ from sb3_t4.experiments.runner import RunResult, RunSpec, parent_death_kill, sin
 
 __all__ = [
     "INSTALL",
+    "KEPT",
     "Backend",
     "BackendError",
     "Outcome",
@@ -159,8 +160,14 @@ def run_command(arguments: list[str], folder: str, extra_env: dict[str, str] | N
             raise
 
 
+#: The status of a run whose folder was found finished when it was to be emptied (finished by another process).
+KEPT = "kept: its folder holds a done.json written since the grid was planned"
+
+
 def remote_outcome(spec: RunSpec, result: RunResult, folder: Path) -> Outcome:
     """The :class:`Outcome` of a run that a worker (Ray task, Slurm job) finished and reported."""
+    if result.kept:
+        return Outcome(spec, True, KEPT, 0.0)
     if result.ok:
         return Outcome(spec, True, "done", result.wall_time_s)
     status = f"FAILED (exit {result.returncode} on {result.host}, see {folder / 'train.log'})"

@@ -1,5 +1,7 @@
 """
 The ``local`` backend: ``--n-jobs`` zoo subprocesses at a time on this machine, each writing its run folder in place.
+The zoo processes die with the driver (``PR_SET_PDEATHSIG``): a driver killed with SIGKILL leaves no run writing into
+a folder that the next driver takes over.
 """
 
 from __future__ import annotations
@@ -7,8 +9,8 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from sb3_t4.experiments.backends.core import Backend, BackendError, Outcome
-from sb3_t4.experiments.runner import Job, RunSpec, monitor_steps
+from sb3_t4.experiments.backends.core import KEPT, Backend, BackendError, Outcome
+from sb3_t4.experiments.runner import FinishedRunError, Job, RunSpec, monitor_steps
 
 __all__ = ["LocalBackend"]
 
@@ -32,10 +34,13 @@ class LocalBackend(Backend):
         self.queue = list(specs)
 
     def poll(self) -> list[Outcome]:
+        outcomes = []
         while self.queue and len(self.jobs) < self.n_jobs:
             spec = self.queue.pop(0)
-            self.jobs.append(Job(spec, spec.folder(self.log_dir), self.extra_env))
-        outcomes = []
+            try:
+                self.jobs.append(Job(spec, spec.folder(self.log_dir), self.extra_env, die_with_parent=True))
+            except FinishedRunError:
+                outcomes.append(Outcome(spec, True, KEPT, 0.0))
         for job in list(self.jobs):
             if job.process.poll() is None:
                 continue

@@ -4,7 +4,8 @@ with the one-line answers to an unreachable cluster or a refused token) and the 
 
 A task runs the zoo in a scratch folder on its node and sends the folder back (a gzipped tar) when the zoo has exited;
 the driver lays it out under the log dir and writes ``done.json``. With ``shared_log_dir`` (a log dir that every node
-mounts at the same path) the task writes in place. A task whose worker process or node dies is retried from scratch by
+mounts at the same path) the task writes in place, holding the run folder's lock (:func:`~sb3_t4.experiments.runner.run_lock`)
+while it does. A task whose worker process or node dies is retried from scratch by
 Ray (``retries``); a zoo exiting non-zero is a failed run (its folder, ``train.log`` included, comes back) and is not
 retried. A task holds its CPUs from its start to its end: it never waits on Ray (a task blocked in ``ray.get`` lends
 its CPUs to the next task). Tasks report their env steps to a small actor without waiting for it, so that the progress
@@ -31,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_t4.experiments.backends.core import (
+    KEPT,
     Backend,
     BackendError,
     Outcome,
@@ -41,7 +43,7 @@ from sb3_t4.experiments.backends.core import (
     run_key,
     run_name,
 )
-from sb3_t4.experiments.runner import RunResult, RunSpec, execute_run, write_done
+from sb3_t4.experiments.runner import FinishedRunError, RunResult, RunSpec, execute_run, remove_run_folder, write_done
 
 __all__ = ["RAY_FLAGS", "RayBackend", "connect_ray"]
 
@@ -197,18 +199,27 @@ def _pack(folder: Path) -> bytes:
 
 
 def _unpack(blob: bytes, folder: Path) -> None:
-    """Lay out a packed run folder as ``folder`` (extracted beside it, then renamed over it)."""
+    """
+    Lay out a packed run folder as ``folder`` (extracted beside it, then renamed over it). Nothing is left of a layout
+    that fails.
+
+    :raises FinishedRunError: ``folder`` holds ``done.json`` (finished by another process): it is kept as it is
+    """
     incoming = folder.with_name(folder.name + ".incoming")
     if incoming.exists():
         shutil.rmtree(incoming)
-    incoming.mkdir(parents=True)
-    with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as archive:
-        if hasattr(tarfile, "data_filter"):
-            archive.extractall(incoming, filter="data")
-        else:  # Python < 3.10.12 / 3.11.4
-            archive.extractall(incoming)
-    if folder.exists():
-        shutil.rmtree(folder)
+    try:
+        incoming.mkdir(parents=True)
+        with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as archive:
+            if hasattr(tarfile, "data_filter"):
+                archive.extractall(incoming, filter="data")
+            else:  # Python < 3.10.12 / 3.11.4
+                archive.extractall(incoming)
+        if folder.exists():
+            remove_run_folder(folder)
+    except BaseException:
+        shutil.rmtree(incoming, ignore_errors=True)
+        raise
     os.replace(incoming, folder)
 
 
@@ -423,7 +434,11 @@ class RayBackend(Backend):
                 outcomes.append(Outcome(spec, False, f"FAILED ({error_line(error)}; {attempts} attempt(s))", 0.0))
                 continue
             if archive is not None:
-                _unpack(archive, folder)
+                try:
+                    _unpack(archive, folder)
+                except FinishedRunError:
+                    outcomes.append(Outcome(spec, True, KEPT, 0.0))
+                    continue
                 if result.ok:
                     write_done(folder, result.record)
             outcomes.append(remote_outcome(spec, result, folder))

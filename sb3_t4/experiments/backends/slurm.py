@@ -1,8 +1,10 @@
 """
 The ``slurm`` backend: one job array through submitit (one run per array task) on a log dir on the cluster's shared
-filesystem; the job writes its folder in place. A job that ends without a result (its node failed, it was killed) is
-submitted again (``retries``); submitit requeues preempted jobs itself. The executor is injectable (``executor``): the
-tests pass submitit's local executor, the same code path without ``sbatch``.
+filesystem; the job writes its folder in place, holding its lock (:func:`~sb3_t4.experiments.runner.run_lock`: a
+job outlives a driver that was killed, and the next driver's job of that run waits for it, or for its heartbeat to
+stop). A job that ends without a result (its node failed, it was killed) is submitted again (``retries``); submitit
+requeues preempted jobs itself. The executor is injectable (``executor``): the tests pass submitit's local executor,
+the same code path without ``sbatch``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_t4.experiments.backends.core import (
+    KEPT,
     Backend,
     BackendError,
     Outcome,
@@ -26,7 +29,18 @@ from sb3_t4.experiments.backends.core import (
     require,
     run_name,
 )
-from sb3_t4.experiments.runner import DONE, RunResult, RunSpec, execute_run, monitor_steps
+from sb3_t4.experiments.locks import live_holder
+from sb3_t4.experiments.runner import (
+    DONE,
+    FinishedRunError,
+    RunResult,
+    RunSpec,
+    execute_run,
+    monitor_steps,
+    remove_run_folder,
+    resumable,
+    run_lock,
+)
 
 __all__ = ["SLURM_FLAGS", "SlurmBackend", "estimated_minutes", "parse_slurm_time"]
 
@@ -126,6 +140,7 @@ class SlurmBackend(Backend):
         self.jobs: dict[Any, RunSpec] = {}
         self.attempts: dict[RunSpec, int] = {}
         self.missing: dict[Any, float] = {}
+        self.kept: list[Outcome] = []
 
     def describe(self) -> str:
         where = "a Slurm job array" if self.cluster == "slurm" else f"a submitit job array ({self.cluster} executor)"
@@ -160,10 +175,9 @@ class SlurmBackend(Backend):
         minutes = self.minutes if self.minutes is not None else max(estimated_minutes(spec) for spec in specs)
         parameters = self.parameters(f"sb3_t4_{specs[0].preset}", minutes)
         self.executor.update_parameters(**parameters)
-        for spec in specs:  # a leftover would look like a started run
-            folder = spec.folder(self.log_dir)
-            if folder.exists():
-                shutil.rmtree(folder)
+        specs = [spec for spec in specs if not self._kept(spec)]
+        if not specs:
+            return
         with self.executor.batch():
             jobs = [self._submit_one(spec) for spec in specs]
         for job, spec in zip(jobs, specs, strict=True):
@@ -172,9 +186,25 @@ class SlurmBackend(Backend):
         array = jobs[0].job_id.split("_")[0] if jobs else "?"
         self.say(f"submitted {len(jobs)} array task(s) as job {array}, --time {_format_minutes(minutes)}")
 
+    def _kept(self, spec: RunSpec) -> bool:
+        """
+        Delete a leftover that would look like a started run (a run folder without a checkpoint to go on from, that no
+        live job holds: a job of a driver that was killed may still run); True for a folder finished meanwhile, which
+        is kept and reported at the next poll instead of being submitted.
+        """
+        folder = spec.folder(self.log_dir)
+        if not folder.exists() or live_holder(run_lock(folder).path) is not None or resumable(spec, folder) is not None:
+            return False
+        try:
+            remove_run_folder(folder)
+        except FinishedRunError:
+            self.kept.append(Outcome(spec, True, KEPT, 0.0))
+            return True
+        return False
+
     def poll(self) -> list[Outcome]:
         utils = self.submitit.core.utils
-        outcomes = []
+        outcomes, self.kept = self.kept, []
         for job, spec in list(self.jobs.items()):
             if not job.done():
                 continue
