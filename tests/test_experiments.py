@@ -1401,3 +1401,284 @@ def test_a_finished_run_is_never_deleted_whatever_was_planned(tmp_path):
     (folder / DONE).unlink()  # an unfinished leftover: removed
     _unpack(_pack(worker), folder)
     assert (folder / "train.log").read_text() == "another attempt" and not (folder / "checkpoint").exists()
+
+
+# ---------------------------------------------------------------------------------- a full device
+
+ENOSPC_HOOK = Path(__file__).resolve().parent / "enospc"  # sitecustomize: SB3_T4_TEST_ENOSPC=PATTERN fails those writes
+#: What a stopped one-run grid keeps when its run has no checkpoint.
+ZERO_KEPT = (
+    "kept 0 finished runs and the last complete checkpoint of 0 unfinished runs (1 other unfinished run without one starts "
+    "again from step 0); "
+)
+FULL_LINE = r"the device holding (?P<path>\S+) is full \((?P<free>[0-9.]+ [KMGT]?B) free\)"
+
+
+def full_env(pattern: str) -> dict[str, str]:
+    """The environment of a driver whose zoo processes find the device full at the files matching ``pattern``."""
+    root = str(Path(__file__).resolve().parents[1])
+    return single_thread_env(PYTHONPATH=f"{ENOSPC_HOOK}{os.pathsep}{root}", SB3_T4_TEST_ENOSPC=pattern)
+
+
+def run_command(args: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def one_error_line(result: subprocess.CompletedProcess | str) -> str:
+    error = (result if isinstance(result, str) else result.stderr).strip()
+    assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+    return error
+
+
+def test_a_checkpoint_that_fills_the_device_stops_the_grid_and_the_same_command_goes_on(tmp_path):
+    """
+    Two runs, one at a time, checkpointed every 200 steps; the device is full when sac_t4 writes the replay buffer of
+    its checkpoint at step 400 (in its zoo process). That checkpoint never replaces the one of step 200 (its partial
+    files are gone), the zoo process says so in one line and exits 75, and the driver stops with one line (which
+    device, how much is free, what was kept: the finished sac run, sac_t4's checkpoint) and exit status 75. With room
+    again, the same command skips the finished run and goes on with sac_t4 from step 200.
+    """
+    from sb3_t4.experiments.checkpoints import read_checkpoint
+
+    args = [*ONE_RUN, "--checkpoint-freq", "200"]
+    args[args.index("400")] = "600"
+    args[args.index("--variants") + 1 : args.index("--envs")] = ["sac", "sac_t4"]
+    folder = tmp_path / ONE_FOLDER
+    done_run = tmp_path / "logs" / "quick" / "sac" / "Pendulum-v1" / "seed_0"
+    stopped = run_command(args, tmp_path, full_env(f"*{ONE_FOLDER}/checkpoint/step_400.tmp/replay_buffer.pkl"))
+    assert stopped.returncode == 75, stopped.stdout + stopped.stderr
+    error = one_error_line(stopped)
+    match = re.search(FULL_LINE, error)
+    assert match and match["path"].endswith(str(ONE_FOLDER)), error
+    assert error.endswith(
+        ": stopped the workers; kept 1 finished run and the last complete checkpoint of 1 unfinished run; "
+        "the same command goes on once there is room"
+    ), error
+    assert re.search(rf"sac_t4 Pendulum-v1 seed 0: FAILED \({FULL_LINE}, see .+train.log\)", stopped.stdout)
+    assert (done_run / DONE).is_file() and not (folder / DONE).exists()
+    assert sorted(p.name for p in (folder / "checkpoint").iterdir()) == ["latest.json", "step_200"]
+    assert read_checkpoint(folder)["steps"] == 200
+    log = (folder / "train.log").read_text()
+    assert re.search(rf"the checkpoint of step 400 not written: {FULL_LINE}; the checkpoint of step 200 is kept\n", log)
+    assert "Traceback" not in log
+
+    again = run_command(args, tmp_path, single_thread_env())
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "2 runs, 1 finished before (skipped), 1 to run" in again.stdout and "runs 1/1 done" in again.stdout
+    assert "# resumed from the checkpoint at step 200" in (folder / "train.log").read_text()
+    record = json.loads((folder / DONE).read_text())
+    assert [(s["zoo"], s["start"]) for s in record["segments"]] == [("Pendulum-v1_1", 0), ("Pendulum-v1_2", 200)]
+
+
+def test_a_zoo_file_that_fills_the_device_stops_the_grid_in_one_line(tmp_path):
+    """The zoo's own write fails (its evaluations.npz): its traceback in train.log tells the driver that the device is
+    full, and the driver stops with the same one line and exit status 75 instead of reporting a failed run."""
+    stopped = run_command(ONE_RUN, tmp_path, full_env(f"*{ONE_FOLDER}/zoo/*/evaluations.npz"))
+    assert stopped.returncode == 75, stopped.stdout + stopped.stderr
+    error = one_error_line(stopped)
+    assert re.search(FULL_LINE, error) and ZERO_KEPT in error, error
+    assert "No space left on device" in (tmp_path / ONE_FOLDER / "train.log").read_text()  # the zoo's own traceback
+    assert not (tmp_path / ONE_FOLDER / DONE).exists()
+
+
+@pytest.mark.parametrize("target", ["spec.json", "done.json"])
+def test_a_record_that_fills_the_device_stops_the_driver_in_one_line(tmp_path, monkeypatch, capsys, target):
+    """
+    The driver's own writes: ``spec.json`` as a run starts, ``done.json`` as it ends (the write creates the temporary
+    file, then fails). One line, exit status 75, no temporary file left, no ``done.json``; a run whose ``done.json``
+    could not be written keeps its checkpoint.
+    """
+    import builtins
+
+    from sb3_t4.experiments import checkpoints, runner
+
+    real = builtins.open
+
+    def full(path, mode="r", *args, **kwargs):
+        handle = real(path, mode, *args, **kwargs)
+        if "w" in mode and Path(path).name == f"{target}.tmp":
+            handle.close()
+            raise OSError(28, "No space left on device", str(path))
+        return handle
+
+    module = checkpoints if target == "spec.json" else runner  # write_json, write_done
+    monkeypatch.setattr(module, "open", full, raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert experiments_main([*ONE_RUN, "--checkpoint-freq", "200"]) == 75
+    error = one_error_line(capsys.readouterr().err)
+    match = re.search(FULL_LINE, error)
+    assert match and match["path"] == str(ONE_FOLDER / f"{target}.tmp"), error
+    kept = {
+        "done.json": "kept 0 finished runs and the last complete checkpoint of 1 unfinished run; ",
+        "spec.json": ZERO_KEPT,
+    }[target]
+    assert f"stopped the workers; {kept}" in error, error
+    assert not list(tmp_path.rglob("*.tmp")) and not list(tmp_path.rglob(DONE))
+    if target == "done.json":
+        assert (ONE_FOLDER / "zoo" / "sac_t4" / "Pendulum-v1_1" / "evaluations.npz").is_file()  # the zoo had finished
+    else:
+        assert not (ONE_FOLDER / "train.log").exists()  # stopped before the zoo started
+
+
+def test_a_checkpoint_written_to_a_full_device_never_replaces_the_previous_one(tmp_path, monkeypatch, capsys):
+    """
+    The checkpoint callback on its own, each write of a checkpoint failing in turn (the model, the replay buffer,
+    ``latest.json``): the previous checkpoint stays the newest, complete, and nothing of the new one is left; the
+    process exits with status 75 after one line. Any other error is raised as it is.
+    """
+    import errno
+
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_t4 import SACMultiStep
+    from sb3_t4.experiments import checkpoints
+    from sb3_t4.experiments.checkpoints import RunCheckpoints, read_checkpoint, write_json
+
+    monkeypatch.chdir(tmp_path)
+    model = SACMultiStep(
+        "MlpPolicy",
+        make_vec_env("Pendulum-v1", seed=0),
+        learning_starts=50,
+        buffer_size=500,
+        batch_size=16,
+        policy_kwargs=dict(net_arch=[8]),
+        seed=0,
+    )
+    callback = RunCheckpoints(every=100, segment="Pendulum-v1_1", started=0.0)
+    model.learn(150, callback=callback)
+    assert read_checkpoint(tmp_path)["steps"] == 100
+    listing = sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoint").rglob("*"))
+    saved = {name: (tmp_path / name).read_bytes() for name in listing if (tmp_path / name).is_file()}
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    real_write_json = checkpoints.write_json
+    for name, target, attribute in (
+        ("the model", model, "save"),
+        ("the replay buffer", model, "save_replay_buffer"),
+        ("latest.json", checkpoints, "write_json"),
+    ):
+        with monkeypatch.context() as patch:
+            patch.setattr(target, attribute, full)
+            with pytest.raises(SystemExit) as exit_:
+                callback.save(200)
+        assert exit_.value.code == 75, name
+        line = capsys.readouterr().err
+        assert re.fullmatch(
+            rf"the checkpoint of step 200 not written: {FULL_LINE}; the checkpoint of step 100 is kept\n", line
+        )
+        assert sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoint").rglob("*")) == listing, name
+        assert all((tmp_path / name).read_bytes() == content for name, content in saved.items()), name
+        assert read_checkpoint(tmp_path)["steps"] == 100
+    assert checkpoints.write_json is real_write_json
+
+    with monkeypatch.context() as patch, pytest.raises(PermissionError):
+        patch.setattr(model, "save", lambda *_: (_ for _ in ()).throw(PermissionError(errno.EACCES, "denied")))
+        callback.save(200)
+    callback.save(200)  # with room: the new one replaces the old one
+    assert read_checkpoint(tmp_path)["steps"] == 200
+    assert sorted(p.name for p in (tmp_path / "checkpoint").iterdir()) == ["latest.json", "step_200"]
+
+    path = tmp_path / "record.json"
+    write_json(path, {"a": 1})
+    with monkeypatch.context() as patch, pytest.raises(OSError, match="No space left"):
+        patch.setattr(checkpoints.json, "dump", full)
+        write_json(path, {"a": 2})
+    assert json.loads(path.read_text()) == {"a": 1} and not path.with_name("record.json.tmp").exists()
+
+
+def test_pack_unpack_and_analyze_on_a_full_device_say_so_in_one_line(tmp_path, monkeypatch, capsys):
+    """The device is full at the first file each command writes: one line naming it and how much is free, exit status
+    75; ``pack`` leaves no archive, half-written or whole."""
+    import builtins
+
+    real = builtins.open
+    fake_run(tmp_path / "logs", "a", "sac", "Hopper-v5", 0, returns_of([0.1, 0.2, 0.3, 0.4], HOPPER))
+
+    def full_under(folder: Path):
+        def opener(path, mode="r", *args, **kwargs):
+            if isinstance(path, str | os.PathLike) and any(flag in mode for flag in "wax+"):
+                if folder in Path(os.path.abspath(path)).parents:
+                    handle = real(path, mode, *args, **kwargs)
+                    handle.close()
+                    raise OSError(28, "No space left on device", str(path))
+            return real(path, mode, *args, **kwargs)
+
+        return opener
+
+    out = tmp_path / "packed"
+    out.mkdir()
+    cases = [
+        (["pack", "--log-dir", str(tmp_path / "logs"), "--out", str(out / "runs.tar.gz")], out, "no archive written"),
+        (
+            ["analyze", "--log-dir", str(tmp_path / "logs"), "--out", str(tmp_path / "report"), "--reps", "50"],
+            tmp_path / "report",
+            f"the report in {tmp_path / 'report'} is incomplete",
+        ),
+    ]
+    for argv, folder, what in cases:
+        with monkeypatch.context() as patch:
+            patch.setattr(builtins, "open", full_under(folder))
+            assert experiments_main(argv) == 75, argv
+        error = one_error_line(capsys.readouterr().err)
+        match = re.search(FULL_LINE, error)
+        assert match and folder in Path(match["path"]).parents, error
+        assert error.startswith(f"python -m sb3_t4.experiments {argv[0]}: error: ") and f": {what}; " in error, error
+        assert error.endswith("the same command works once there is room"), error
+    assert list(out.iterdir()) == []
+
+    assert experiments_main(cases[0][0]) == 0
+    capsys.readouterr()
+    moved = tmp_path / "moved"
+    with monkeypatch.context() as patch:
+        patch.setattr(builtins, "open", full_under(moved))
+        assert experiments_main(["unpack", str(out / "runs.tar.gz"), "--log-dir", str(moved)]) == 75
+    error = one_error_line(capsys.readouterr().err)
+    assert re.search(FULL_LINE, error) and "the runs unpacked before it are in place, the others were not" in error
+
+
+def test_a_remote_worker_reports_a_full_device_to_its_driver(tmp_path, monkeypatch):
+    """What a Ray task or a Slurm job runs (``execute_run``): a full device in its zoo process, or in its own first
+    write, comes back as a failed run naming the device, which the driver's outcome carries (and stops the grid on);
+    the worker's run lock is released either way."""
+    import platform
+
+    from sb3_t4.experiments import checkpoints
+    from sb3_t4.experiments.backends.core import remote_outcome
+    from sb3_t4.experiments.runner import execute_run
+
+    (spec,) = plan(
+        presets.get_preset("quick").select(
+            variants=["sac_t4"],
+            envs=["Pendulum-v1"],
+            seeds=[0],
+            steps=400,
+            eval_freq=200,
+            eval_episodes=1,
+            params=[("policy_kwargs", "dict(net_arch=[16])"), ("learning_starts", "100")],
+        )
+    )
+    folder = spec.folder(tmp_path)
+    env = full_env("*/zoo/*/evaluations.npz")
+    hook = {key: env[key] for key in ("PYTHONPATH", "SB3_T4_TEST_ENOSPC")}
+    result = execute_run(spec, folder, hook)
+    assert not result.ok and result.returncode == 1 and re.fullmatch(FULL_LINE, result.disk_full), result
+    outcome = remote_outcome(spec, result, folder)
+    assert outcome.disk_full == result.disk_full and not outcome.ok
+    assert outcome.status == f"FAILED ({result.disk_full} on {platform.node()}, see {folder / 'train.log'})"
+    assert not (folder.parent / f".{folder.name}.lock").exists()
+
+    real = open
+
+    def full(path, mode="r", *args, **kwargs):
+        if "w" in mode and Path(path).name == "spec.json.tmp":
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoints, "open", full, raising=False)
+    result = execute_run(spec, folder, {})
+    assert (result.ok, result.returncode) == (False, 75) and re.fullmatch(FULL_LINE, result.disk_full), result
+    assert result.disk_full.startswith(f"the device holding {folder / 'spec.json.tmp'} is full")
+    assert not (folder.parent / f".{folder.name}.lock").exists() and not (folder / "train.log").exists()

@@ -23,6 +23,7 @@ from pathlib import Path
 from sb3_t4.experiments.backends import BackendError, add_backend_arguments, backend_from_arguments
 from sb3_t4.experiments.discrepancy import add_arguments as discrepancy_arguments
 from sb3_t4.experiments.discrepancy import main as run_discrepancy
+from sb3_t4.experiments.disk import DISK_FULL_EXIT, DiskFullError, full_device, is_disk_full
 from sb3_t4.experiments.errors import InputError
 from sb3_t4.experiments.locks import LockHeld
 from sb3_t4.experiments.presets import PRESETS, estimate_cost, get_preset
@@ -37,6 +38,15 @@ def _param(text: str) -> tuple[str, str]:
 
 def _sigterm(*_: object) -> None:
     raise KeyboardInterrupt
+
+
+AGAIN = "the same command works once there is room"
+
+
+def _full(prog: str, command: str, error: BaseException, path: str | Path, what: str) -> int:
+    """The one line of a command stopped by a full device (``what``: what it left), and its exit status."""
+    print(f"{prog} {command}: error: {full_device(path, error)}: {what}", file=sys.stderr)
+    return DISK_FULL_EXIT
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         except (BackendError, InputError, LockHeld) as error:
             print(f"{parser.prog} run: error: {error}", file=sys.stderr)
             return 2
+        except DiskFullError as error:
+            print(f"{parser.prog} run: error: {error}", file=sys.stderr)
+            return DISK_FULL_EXIT
         except KeyboardInterrupt:
             return 130
         return 1 if result["failed"] or result["refused"] else 0
@@ -188,6 +201,11 @@ def main(argv: list[str] | None = None) -> int:
                 if unpacked["refused"]:
                     return 1
         except (OSError, ValueError, tarfile.TarError) as error:
+            if is_disk_full(error) and args.command == "pack":
+                return _full(parser.prog, "pack", error, args.out, f"no archive written; {AGAIN}")
+            if is_disk_full(error):
+                kept = "the runs unpacked before it are in place, the others were not"
+                return _full(parser.prog, "unpack", error, args.log_dir, f"{kept}; {AGAIN} (it keeps those)")
             print(f"{parser.prog} {args.command}: error: {error}", file=sys.stderr)
             return 2
         return 0
@@ -207,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as error:  # a run found in two log dirs
         print(f"{parser.prog} analyze: error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        if not is_disk_full(error):
+            raise
+        return _full(parser.prog, "analyze", error, args.out, f"the report in {args.out} is incomplete; {AGAIN}")
     for line in result["unreadable"]:
         print(f"left out: {line}")
     return 0

@@ -13,6 +13,12 @@ keeps that list, and the analysis joins the segments' evaluations, scalars and w
 (:func:`~sb3_t4.experiments.analysis.loading.load_runs`). A segment whose process stopped after the last checkpoint is not in
 the list: its steps since that checkpoint are made again by the next segment.
 
+A checkpoint is written under a temporary name (``step_<S>.tmp``), renamed into place when complete, and made the
+newest by replacing ``latest.json`` (itself written to a temporary file and renamed); the older ones are deleted only
+then. A checkpoint that cannot be written (a full device) never replaces the previous one: its partial files are
+deleted, and the zoo process exits with status :data:`~sb3_t4.experiments.disk.DISK_FULL_EXIT` after one line saying
+which device is full, so that the runner stops the grid and the same command goes on from the previous checkpoint.
+
 What a resumed run loses, beside those steps: the episode in progress at the checkpoint (the environment's state is not
 saved; the next segment starts a new episode, and the buffer's newest transition is marked as a time-limit truncation so
 that no multi-step target runs from one episode into the other), and, for the zoo's own algorithms (SB3's, sb3-contrib's),
@@ -31,12 +37,15 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_t4.experiments.disk import DISK_FULL_EXIT, full_device, is_disk_full
 
 __all__ = [
     "CHECKPOINT",
@@ -55,11 +64,16 @@ SEGMENTS = "segments.json"
 
 
 def write_json(path: Path, content: Any) -> None:
-    """Write ``content`` to ``path`` atomically (a temporary file renamed)."""
+    """Write ``content`` to ``path`` atomically (a temporary file renamed): a write that fails (a full device) leaves
+    ``path`` as it was and no temporary file."""
     temporary = path.with_name(path.name + ".tmp")
-    with open(temporary, "w") as file:
-        json.dump(content, file, indent=1)
-    os.replace(temporary, path)
+    try:
+        with open(temporary, "w") as file:
+            json.dump(content, file, indent=1)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def checkpoint_state(state: Any, has_model: Callable[[str], bool]) -> dict[str, Any] | None:
@@ -167,7 +181,10 @@ class RunCheckpoints(BaseCallback):
                 "wall_time_s": round(self.before, 1),
             }
         )
-        write_json(self.root / SEGMENTS, self.segments)
+        try:
+            write_json(self.root / SEGMENTS, self.segments)
+        except OSError as error:
+            self._stop_for_space(error, "the run's segments.json")
         self.next_save = (start // self.every + 1) * self.every if self.every else 0
 
     def _on_step(self) -> bool:
@@ -180,26 +197,46 @@ class RunCheckpoints(BaseCallback):
             self.next_save = (steps // self.every + 1) * self.every
 
     def save(self, steps: int) -> None:
-        """Write the checkpoint of step ``steps``, then point ``latest.json`` at it and delete the older ones."""
+        """Write the checkpoint of step ``steps``, then point ``latest.json`` at it and delete the older ones. On a full
+        device, the previous checkpoint stays the newest and the process exits (:data:`DISK_FULL_EXIT`)."""
         folder = self.root / CHECKPOINT
         name = f"step_{steps}"
         temporary, target = folder / (name + ".tmp"), folder / name
-        shutil.rmtree(temporary, ignore_errors=True)
-        temporary.mkdir(parents=True)
-        self.model.save(temporary / "model.zip")
-        if hasattr(self.model, "save_replay_buffer"):
-            self.model.save_replay_buffer(temporary / "replay_buffer.pkl")
-        shutil.rmtree(target, ignore_errors=True)
-        temporary.rename(target)
-        state = {
-            "steps": steps,
-            "model": f"{name}/model.zip",
-            "wall_time_s": round(self.before + time.time() - self.started, 1),
-            "segments": self.segments,
-        }
-        write_json(folder / LATEST, state)
+        try:
+            shutil.rmtree(temporary, ignore_errors=True)
+            temporary.mkdir(parents=True)
+            self.model.save(temporary / "model.zip")
+            if hasattr(self.model, "save_replay_buffer"):
+                self.model.save_replay_buffer(temporary / "replay_buffer.pkl")
+            shutil.rmtree(target, ignore_errors=True)
+            temporary.rename(target)
+            state = {
+                "steps": steps,
+                "model": f"{name}/model.zip",
+                "wall_time_s": round(self.before + time.time() - self.started, 1),
+                "segments": self.segments,
+            }
+            write_json(folder / LATEST, state)
+        except OSError as error:
+            shutil.rmtree(temporary, ignore_errors=True)
+            newest = read_checkpoint(self.root)
+            if newest is None or newest["model"] != f"{name}/model.zip":
+                shutil.rmtree(target, ignore_errors=True)  # renamed into place, but latest.json not replaced
+            self._stop_for_space(error, f"the checkpoint of step {steps}")
         for old in folder.glob("step_*"):
             if old.name != name:
                 shutil.rmtree(old, ignore_errors=True)
         if self.verbose:
             print(f"Checkpoint at step {steps}: {target}")
+
+    def _stop_for_space(self, error: OSError, what: str) -> None:
+        """Re-raise ``error`` unless it is a full device; then say so in one line and exit with DISK_FULL_EXIT."""
+        if not is_disk_full(error):
+            raise error
+        newest = read_checkpoint(self.root)
+        kept = f"the checkpoint of step {newest['steps']} is kept" if newest is not None else "no checkpoint yet"
+        try:
+            print(f"{what} not written: {full_device(self.root, error)}; {kept}", file=sys.stderr, flush=True)
+        except OSError:  # train.log is on that device too
+            pass
+        raise SystemExit(DISK_FULL_EXIT)

@@ -4,7 +4,9 @@ progress lines (runs done, env steps, elapsed and estimated time left). The runs
 resumption are :mod:`.runner`'s.
 
 One driver per preset folder: the driver holds ``<log-dir>/<preset>/.driver.lock`` (:mod:`.locks`) from before it
-plans to its end, and a second driver on that folder stops with one line saying who holds it.
+plans to its end, and a second driver on that folder stops with one line saying who holds it. A full device stops the
+grid (its workers stopped, every finished run and every complete checkpoint kept) with one line saying so
+(:class:`~sb3_t4.experiments.disk.DiskFullError`).
 """
 
 from __future__ import annotations
@@ -15,14 +17,17 @@ from pathlib import Path
 from typing import TextIO
 
 from sb3_t4.experiments.backends import Backend, LocalBackend
+from sb3_t4.experiments.checkpoints import read_checkpoint
+from sb3_t4.experiments.disk import DiskFullError, full_device, is_disk_full
 from sb3_t4.experiments.locks import FolderLock
 from sb3_t4.experiments.presets import Preset
-from sb3_t4.experiments.runner import plan, read_record
+from sb3_t4.experiments.runner import DONE, RunSpec, plan, read_record
 
 __all__ = ["DRIVER_LOCK", "driver_lock", "run_preset"]
 
 #: The driver's lock file in its preset's folder.
 DRIVER_LOCK = ".driver.lock"
+AGAIN = "the same command goes on once there is room"
 
 
 def driver_lock(log_dir: str | Path, preset: str) -> FolderLock:
@@ -32,6 +37,29 @@ def driver_lock(log_dir: str | Path, preset: str) -> FolderLock:
         what="driver",
         refused="let it end, or stop it, then run this command again (finished runs are kept), or use another --log-dir",
     )
+
+
+def _plural(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
+
+
+def kept_line(specs: list[RunSpec], log_dir: Path) -> str:
+    """What a stopped grid keeps: its finished runs and the unfinished ones with a complete checkpoint (and how many
+    start again from step 0)."""
+    finished = checkpointed = 0
+    for spec in specs:
+        folder = spec.folder(log_dir)
+        if (folder / DONE).is_file():
+            finished += 1
+        elif read_checkpoint(folder) is not None:
+            checkpointed += 1
+    line = f"kept {_plural(finished, 'finished run')} and the last complete checkpoint of "
+    line += _plural(checkpointed, "unfinished run")
+    others = len(specs) - finished - checkpointed
+    if others:
+        start = "starts" if others == 1 else "start"
+        line += f" ({_plural(others, 'other unfinished run')} without one {start} again from step 0)"
+    return line
 
 
 def _format_time(seconds: float) -> str:
@@ -63,11 +91,18 @@ def run_preset(
         started because their record cannot be read, :func:`~sb3_t4.experiments.runner.read_record`, each named in a
         line of ``stream``)
     :raises ~sb3_t4.experiments.locks.LockHeld: another live driver holds the preset's folder (nothing was changed)
+    :raises ~sb3_t4.experiments.disk.DiskFullError: the device of the log dir (or of a worker's scratch folder) is full
+        (the workers stopped; the finished runs and the complete checkpoints kept)
     """
     stream = stream or sys.stdout
     log_dir = Path(log_dir)
     backend = backend if backend is not None else LocalBackend(n_jobs)
-    lock = None if dry_run else driver_lock(log_dir, preset.name).acquire()
+    try:
+        lock = None if dry_run else driver_lock(log_dir, preset.name).acquire()
+    except OSError as error:
+        if not is_disk_full(error):
+            raise
+        raise DiskFullError(f"{full_device(log_dir, error)}: nothing was started; {AGAIN}") from None
     try:
         return _run(preset, log_dir, progress_interval, stream, dry_run, extra_env, backend, lock)
     finally:
@@ -120,12 +155,18 @@ def _run(
     if not todo:
         return result
 
-    backend.open(log_dir, extra_env or {}, say)
+    try:
+        backend.open(log_dir, extra_env or {}, say)
+    except OSError as error:
+        if not is_disk_full(error):
+            raise
+        raise DiskFullError(f"{full_device(log_dir, error)}: nothing was started; {AGAIN}") from None
     done_steps, start, last = 0, time.time(), 0.0
     warned = False
     try:
         backend.submit(todo)
         while True:
+            full = None
             for outcome in backend.poll():
                 done_steps += outcome.spec.budget.steps
                 result["finished" if outcome.ok else "failed"].append(str(outcome.spec.folder(log_dir)))
@@ -133,6 +174,9 @@ def _run(
                     f"{outcome.spec.variant.name} {outcome.spec.env} seed {outcome.spec.seed}: {outcome.status} "
                     f"in {_format_time(outcome.seconds)}"
                 )
+                full = full or outcome.disk_full
+            if full is not None:
+                raise DiskFullError(full)
             if lock is not None and lock.lost and not warned:
                 warned = True
                 say(f"warning: another process replaced this driver's lock {lock.path}; two drivers may now share it")
@@ -156,6 +200,12 @@ def _run(
         say(f"interrupted: {backend.stop_note} (next time, their runs go on from their last checkpoint or restart cleanly)")
         backend.cancel()
         raise
+    except (OSError, DiskFullError) as error:
+        if isinstance(error, OSError) and not is_disk_full(error):
+            raise
+        backend.cancel()
+        where = str(error) if isinstance(error, DiskFullError) else full_device(log_dir, error)
+        raise DiskFullError(f"{where}: stopped the workers; {kept_line(todo, log_dir)}; {AGAIN}") from None
     finally:
         backend.close()
     return result

@@ -52,6 +52,7 @@ import yaml
 
 from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, read_segments, write_json
 from sb3_t4.experiments.checkpoints import SEGMENTS as SEGMENTS_FILE
+from sb3_t4.experiments.disk import DISK_FULL_EXIT, full_device, is_disk_full, log_says_full
 from sb3_t4.experiments.errors import InputError
 from sb3_t4.experiments.locks import STALE_S, FolderLock
 from sb3_t4.experiments.presets import EnvBudget, Preset, Variant, runs_of
@@ -466,11 +467,16 @@ def done_record(
 
 
 def write_done(folder: Path, record: dict[str, Any]) -> None:
-    """Write ``done.json`` atomically (a temporary file renamed): the last file of a finished run."""
+    """Write ``done.json`` atomically (a temporary file renamed): the last file of a finished run. A write that fails
+    (a full device) leaves no ``done.json`` and no temporary file."""
     temporary = folder / (DONE + ".tmp")
-    with open(temporary, "w") as file:
-        json.dump(record, file, indent=1)
-    os.replace(temporary, folder / DONE)
+    try:
+        with open(temporary, "w") as file:
+            json.dump(record, file, indent=1)
+        os.replace(temporary, folder / DONE)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
 
 
 def single_thread_env(**extra: str) -> dict[str, str]:
@@ -514,20 +520,27 @@ class Job:
         self.command = spec.command(folder, self.segment)
         env = single_thread_env(**extra_env)
         self.log: TextIO = open(folder / "train.log", "a" if self.resume is not None else "w")
-        if self.resume is not None:
-            self.log.write(f"\n# resumed from the checkpoint at step {self.resume['steps']}\n")
-        self.log.write("$ " + " ".join(self.command) + "\n")
-        self.log.flush()
         self.record: dict[str, Any] | None = None
-        self.process = subprocess.Popen(
-            self.command,
-            cwd=folder,
-            env=env,
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-            preexec_fn=parent_death_kill() if die_with_parent else None,
-        )
+        try:
+            if self.resume is not None:
+                self.log.write(f"\n# resumed from the checkpoint at step {self.resume['steps']}\n")
+            self.log.write("$ " + " ".join(self.command) + "\n")
+            self.log.flush()
+            self.process = subprocess.Popen(
+                self.command,
+                cwd=folder,
+                env=env,
+                stdout=self.log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                preexec_fn=parent_death_kill() if die_with_parent else None,
+            )
+        except BaseException:
+            try:
+                self.log.close()
+            except OSError:  # the buffered line cannot be written either (a full device)
+                pass
+            raise
 
     def finish(self, write: bool = True) -> bool:
         """Close the log; on success keep the ``done.json`` record and (``write``) write it. True when the run succeeded."""
@@ -541,6 +554,14 @@ class Job:
                 write_done(self.folder, self.record)
             shutil.rmtree(self.folder / CHECKPOINT, ignore_errors=True)  # models and buffers: no use once finished
         return ok
+
+    def disk_full(self) -> str | None:
+        """For a run that failed: ``the device holding ... is full (... free)`` when it failed for want of space (the
+        checkpoint callback's exit status, or a traceback of the zoo's own files in ``train.log``), else None."""
+        code = self.process.returncode
+        if code in (None, 0) or not (code == DISK_FULL_EXIT or log_says_full(self.folder / "train.log")):
+            return None
+        return full_device(self.folder)
 
     def stop(self) -> None:
         if self.process.poll() is None:
@@ -565,6 +586,8 @@ class RunResult:
     host: str
     #: the ``done.json`` content (None when the run failed)
     record: dict[str, Any] | None = None
+    #: for a run stopped by a full device: which device, how much is free (:func:`~sb3_t4.experiments.disk.full_device`)
+    disk_full: str | None = None
     #: the folder held ``done.json`` already (finished by another process since the grid was planned) and was kept
     kept: bool = False
 
@@ -583,8 +606,8 @@ def execute_run(
     exception here (a cancellation, a signal) stops the zoo first; so does the death of this thread.
 
     :param report: called about every ``report_interval`` seconds with the run's env steps so far (the Monitor CSV)
-    :return: the exit status, whether the run succeeded, its wall time, the host and the ``done.json`` record (for a
-        folder that was finished already: ``kept``)
+    :return: the exit status, whether the run succeeded, its wall time, the host and the ``done.json`` record (or,
+        for a run stopped by a full device, which device; for a folder that was finished already, ``kept``)
     :raises ~sb3_t4.experiments.locks.LockHeld: another worker still executes the run after the lost attempt's
         heartbeat has had time to stop
     """
@@ -595,6 +618,10 @@ def execute_run(
             job = Job(spec, folder, extra_env or {}, die_with_parent=True)
         except FinishedRunError:
             return RunResult(0, True, 0.0, platform.node(), kept=True)
+        except OSError as error:
+            if not is_disk_full(error):
+                raise
+            return RunResult(DISK_FULL_EXIT, False, 0.0, platform.node(), disk_full=full_device(folder, error))
         last = time.time()
         try:
             while job.process.poll() is None:
@@ -605,13 +632,19 @@ def execute_run(
         except BaseException:
             job.stop()
             raise
-        ok = job.finish(write=write)
+        try:
+            ok = job.finish(write=write)
+        except OSError as error:  # done.json
+            if not is_disk_full(error):
+                raise
+            return RunResult(DISK_FULL_EXIT, False, 0.0, platform.node(), disk_full=full_device(folder, error))
         return RunResult(
             returncode=int(job.process.returncode),
             ok=ok,
             wall_time_s=round(time.time() - job.start, 1),
             host=platform.node(),
             record=job.record,
+            disk_full=None if ok else job.disk_full(),
         )
     finally:
         lock.release()

@@ -28,6 +28,7 @@ __all__ = [
     "Outcome",
     "check_installed",
     "error_line",
+    "failed_status",
     "remote_outcome",
     "require",
     "run_command",
@@ -74,12 +75,14 @@ def run_key(spec: RunSpec) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Outcome:
-    """A run that ended: whether it succeeded, the status printed for it and how long it took."""
+    """A run that ended: whether it succeeded, the status printed for it and how long it took; for a run stopped by a
+    full device, which device (:func:`~sb3_t4.experiments.disk.full_device`), upon which the driver stops the grid."""
 
     spec: RunSpec
     ok: bool
     status: str
     seconds: float
+    disk_full: str | None = None
 
 
 class Backend(abc.ABC):
@@ -164,14 +167,21 @@ def run_command(arguments: list[str], folder: str, extra_env: dict[str, str] | N
 KEPT = "kept: its folder holds a done.json written since the grid was planned"
 
 
+def failed_status(returncode: int, log: Path, host: str | None = None, disk_full: str | None = None) -> str:
+    """``FAILED (exit N[ on HOST], see LOG)``; for a run stopped by a full device, ``FAILED (the device holding ... is
+    full (... free)[ on HOST], see LOG)``."""
+    where = f" on {host}" if host else ""
+    return f"FAILED ({disk_full}{where}, see {log})" if disk_full else f"FAILED (exit {returncode}{where}, see {log})"
+
+
 def remote_outcome(spec: RunSpec, result: RunResult, folder: Path) -> Outcome:
     """The :class:`Outcome` of a run that a worker (Ray task, Slurm job) finished and reported."""
     if result.kept:
         return Outcome(spec, True, KEPT, 0.0)
     if result.ok:
         return Outcome(spec, True, "done", result.wall_time_s)
-    status = f"FAILED (exit {result.returncode} on {result.host}, see {folder / 'train.log'})"
-    return Outcome(spec, False, status, result.wall_time_s)
+    status = failed_status(result.returncode, folder / "train.log", result.host, result.disk_full)
+    return Outcome(spec, False, status, result.wall_time_s, result.disk_full)
 
 
 def error_line(error: BaseException) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from sb3_t4.experiments.backends.core import KEPT, Backend, BackendError, Outcome
+from sb3_t4.experiments.backends.core import KEPT, Backend, BackendError, Outcome, failed_status
 from sb3_t4.experiments.runner import FinishedRunError, Job, RunSpec, monitor_steps
 
 __all__ = ["LocalBackend"]
@@ -34,6 +34,8 @@ class LocalBackend(Backend):
         self.queue = list(specs)
 
     def poll(self) -> list[Outcome]:
+        """The runs that ended; an ``OSError`` of a full device (writing a run's first files or its ``done.json``)
+        propagates, for the driver to stop the grid."""
         outcomes = []
         while self.queue and len(self.jobs) < self.n_jobs:
             spec = self.queue.pop(0)
@@ -46,8 +48,9 @@ class LocalBackend(Backend):
                 continue
             self.jobs.remove(job)
             ok = job.finish()
-            status = "done" if ok else f"FAILED (exit {job.process.returncode}, see {job.folder / 'train.log'})"
-            outcomes.append(Outcome(job.spec, ok, status, time.time() - job.start))
+            full = None if ok else job.disk_full()
+            status = "done" if ok else failed_status(job.process.returncode, job.folder / "train.log", disk_full=full)
+            outcomes.append(Outcome(job.spec, ok, status, time.time() - job.start, full))
         return outcomes
 
     def running(self) -> dict[RunSpec, int]:

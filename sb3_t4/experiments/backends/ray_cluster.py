@@ -201,7 +201,7 @@ def _pack(folder: Path) -> bytes:
 def _unpack(blob: bytes, folder: Path) -> None:
     """
     Lay out a packed run folder as ``folder`` (extracted beside it, then renamed over it). Nothing is left of a layout
-    that fails.
+    that fails (a full device).
 
     :raises FinishedRunError: ``folder`` holds ``done.json`` (finished by another process): it is kept as it is
     """
