@@ -612,7 +612,7 @@ def test_one_driver_per_log_dir_on_ray_and_a_killed_driver_leaves_it_to_the_next
     assert not (folder / DONE).exists()
     after = ray_driver(args, ENV, tmp_path, timeout=300)
     assert after.returncode == 0, after.stdout + after.stderr
-    assert "took over the lock of a driver that has ended (host " in after.stdout
+    assert "took over the lock of a driver that is gone (host " in after.stdout
     assert f"pid {killed.pid}, since" in after.stdout and "runs 1/1 done (0 running, 0 failed)" in after.stdout
     assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1
 

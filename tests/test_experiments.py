@@ -1256,7 +1256,7 @@ def test_a_driver_killed_with_sigkill_leaves_its_lock_to_the_next_one(tmp_path):
         timeout=240,
     )
     assert second.returncode == 0, second.stdout + second.stderr
-    assert "took over the lock of a driver that has ended (host " in second.stdout
+    assert "took over the lock of a driver that is gone (host " in second.stdout
     assert f", pid {first.pid}, since " in second.stdout
     assert "1 runs, 0 finished before (skipped), 1 to run" in second.stdout and "runs 1/1 done" in second.stdout
     assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1  # restarted cleanly

@@ -44,8 +44,8 @@ def _plural(count: int, word: str) -> str:
 
 
 def kept_line(specs: list[RunSpec], log_dir: Path) -> str:
-    """What a stopped grid keeps: its finished runs and the unfinished ones with a complete checkpoint (and how many
-    start again from step 0)."""
+    """What a stopped grid keeps: its finished runs (this driver's and earlier ones) and the unfinished ones with a
+    complete checkpoint (and how many start again from step 0)."""
     finished = checkpointed = 0
     for spec in specs:
         folder = spec.folder(log_dir)
@@ -124,7 +124,7 @@ def _run(
         print(f"[benchmark] {text}", file=stream, flush=True)
 
     if lock is not None and lock.took_over is not None:
-        say(f"took over the lock of a driver that has ended ({lock.took_over.describe()})")
+        say(f"took over the lock of a driver that is gone ({lock.took_over.describe()})")
     specs = plan(preset)
     result: dict[str, list[str]] = {"skipped": [], "finished": [], "failed": [], "refused": []}
     todo, problems = [], []
@@ -205,7 +205,7 @@ def _run(
             raise
         backend.cancel()
         where = str(error) if isinstance(error, DiskFullError) else full_device(log_dir, error)
-        raise DiskFullError(f"{where}: stopped the workers; {kept_line(todo, log_dir)}; {AGAIN}") from None
+        raise DiskFullError(f"{where}: stopped the workers; {kept_line(specs, log_dir)}; {AGAIN}") from None
     finally:
         backend.close()
     return result
