@@ -595,3 +595,39 @@ def test_a_run_replaced_by_unpack_is_back_in_place_when_the_last_rename_fails(tm
         unpack(tmp_path / "runs.tar", log_dir)
     assert tree(log_dir, folder_times=False) == before
     assert "done.json.unpacking" in staged and not {"done.json", "spec.json", "train.log"} & set(staged)
+
+
+def test_a_full_device_while_unpacking_is_said_as_such_and_changes_nothing(tmp_path, log_dir, monkeypatch):
+    """A write into the log dir that fails for want of space, while a run's files are extracted or while its replay
+    buffer is written back: the error is the full device's (for the command's one line), not a damaged archive or a
+    refused run, and the log dir is as it was."""
+    import errno
+
+    import stable_baselines3.common.save_util as save_util
+
+    from sb3_t4.experiments import archive
+    from sb3_t4.experiments.disk import is_disk_full
+
+    there = tmp_path / "there"
+    run_folder(there, "sac_t4", checkpoint=500, steps=600)  # further on than the log dir's copy (step 300): replaces it
+    pack(there, tmp_path / "runs.tar")
+    before = tree(log_dir, folder_times=False)
+    real = open
+
+    def full(path, mode="r", *args, **kwargs):
+        if "w" in mode:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return real(path, mode, *args, **kwargs)
+
+    def full_pickle(*_args, **_kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    for target, name, replacement in ((archive, "open", full), (save_util, "save_to_pkl", full_pickle)):
+        with monkeypatch.context() as patch:
+            patch.setattr(target, name, replacement, raising=False)
+            with pytest.raises(OSError) as raised:
+                unpack(tmp_path / "runs.tar", log_dir)
+        assert is_disk_full(raised.value), name
+        assert tree(log_dir, folder_times=False) == before, name
+    assert unpack(tmp_path / "runs.tar", log_dir)["replaced"] == ["preset/sac_t4/Env-v0/seed_0"]  # with room
+    assert read_checkpoint(log_dir / "preset" / "sac_t4" / "Env-v0" / "seed_0")["steps"] == 500

@@ -1637,6 +1637,7 @@ def test_pack_unpack_and_analyze_on_a_full_device_say_so_in_one_line(tmp_path, m
         assert experiments_main(["unpack", str(out / "runs.tar.gz"), "--log-dir", str(moved)]) == 75
     error = one_error_line(capsys.readouterr().err)
     assert re.search(FULL_LINE, error) and "the runs unpacked before it are in place, the others were not" in error
+    assert "damaged" not in error and not list(moved.rglob("*unpacking*"))  # the full device, not the archive, named
 
 
 def test_a_remote_worker_reports_a_full_device_to_its_driver(tmp_path, monkeypatch):

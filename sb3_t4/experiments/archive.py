@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from sb3_t4.experiments.checkpoints import CHECKPOINT, LATEST, checkpoint_state, read_checkpoint, run_progress
+from sb3_t4.experiments.disk import is_disk_full
 from sb3_t4.experiments.errors import InputError
 from sb3_t4.experiments.runner import DONE, SPEC, parse_record, read_record, run_path
 
@@ -530,10 +531,14 @@ def unpack(archive: str | Path, log_dir: str | Path) -> dict[str, list[str]]:
                 try:
                     held = _extract(tar, members, staging)
                 except _READ_ERRORS as error:
+                    if is_disk_full(error):  # a write into the log dir, not the archive: said as such by the caller
+                        raise
                     raise _cannot_read(archive, error) from None
                 try:
                     _expand_buffers(staging)
                 except (ValueError, OSError, EOFError, KeyError, pickle.UnpicklingError, zipfile.BadZipFile) as error:
+                    if is_disk_full(error):
+                        raise
                     done["refused"].append(
                         f"{run}: the archive's replay buffer ({COMPACT}) cannot be read ({_reason(error)}): pack it again "
                         "where it ran"
