@@ -81,3 +81,44 @@ html_theme = "sphinx_rtd_theme"
 html_title = f"sb3_t4 {release}"
 html_static_path: list[str] = []
 html_show_sourcelink = False
+
+
+# ---------------------------------------------------------------------------------- the backbones' table
+
+
+def _backbones_table() -> list[str]:
+    """The rows of ``.. backbones::``: one per row of the backbone registry, with its zoo algorithms."""
+    from sb3_t4.algorithms.backbones import BACKBONES
+    from sb3_t4.zoo.algorithms import zoo_algos
+
+    algos = zoo_algos()
+    updates = {"train": "updated in ``train``", "on_step": "updated in ``_on_step``", None: "none"}
+    lines = [".. list-table::", "   :header-rows: 1", ""]
+    lines += ["   * - class", "     - backbone", "     - actions", "     - target networks", "     - zoo ``--algo``"]
+    for row in BACKBONES.values():
+        owner = "sb3-contrib" if row.contrib else "SB3"
+        names = ", ".join(f"``{algo}``" for algo, zoo_algo in algos.items() if zoo_algo.backbone == row.name)
+        lines += [
+            f"   * - :doc:`{row.class_name} <{row.name}>`",
+            f"     - {owner}'s ``{row.parent.rsplit('.', 1)[1]}``",
+            f"     - ``{row.action_space}``",
+            f"     - {updates[row.target_update]}",
+            f"     - {names}",
+        ]
+    return lines
+
+
+def setup(app: object) -> None:
+    from docutils import nodes
+    from docutils.statemachine import StringList
+    from sphinx.util.docutils import SphinxDirective
+
+    class Backbones(SphinxDirective):
+        """``.. backbones::``: the table of the backbones, from :data:`sb3_t4.algorithms.backbones.BACKBONES`."""
+
+        def run(self) -> list[nodes.Node]:
+            container = nodes.container()
+            self.state.nested_parse(StringList(_backbones_table(), source="backbones"), self.content_offset, container)
+            return list(container.children)
+
+    app.add_directive("backbones", Backbones)  # type: ignore[attr-defined]

@@ -19,6 +19,11 @@ def same_start(ours, theirs) -> None:
         model.set_logger(Logger(folder=None, output_formats=[]))
 
 
+def multistep_target(model, data, ent_coef=None):
+    """The backbone's critic target on ``data`` (the soft backbones, SAC and TQC, also take their entropy coefficient)."""
+    return model._multistep_target(data) if ent_coef is None else model._multistep_target(data, ent_coef)
+
+
 def zoo_env(**extra: str) -> dict[str, str]:
     """A zoo subprocess's environment in a test: one thread, warnings off, the import hook on unless ``extra`` says."""
     env = single_thread_env()

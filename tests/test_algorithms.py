@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import same_start
+from conftest import multistep_target, same_start
 from gymnasium import spaces
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -368,10 +368,10 @@ def test_closed_form_nstep_target_equals_the_general_path(algo):
         closed_form = False
 
     th.manual_seed(3)
-    fast = model._multistep_target(data, ent_coef)
+    fast = multistep_target(model, data, ent_coef)
     model.trace_operator = General(gamma=0.9)
     th.manual_seed(3)
-    general = model._multistep_target(data, ent_coef)
+    general = multistep_target(model, data, ent_coef)
     th.testing.assert_close(fast.targets, general.targets, rtol=1e-5, atol=1e-5)
     assert th.equal(fast.lengths, general.lengths) and th.equal(fast.coefs, general.coefs)
     assert fast.disagreement is None and general.disagreement is None
@@ -383,7 +383,7 @@ def test_closed_form_nstep_target_equals_the_general_path(algo):
     model.trace_operator = Halved(gamma=0.9)
     assert not model.trace_operator.closed_form
     th.manual_seed(3)
-    th.testing.assert_close(model._multistep_target(data, ent_coef).targets, 0.5 * general.targets, rtol=1e-5, atol=1e-5)
+    th.testing.assert_close(multistep_target(model, data, ent_coef).targets, 0.5 * general.targets, rtol=1e-5, atol=1e-5)
 
 
 def test_td3_without_noise_is_deterministic_behaviour():

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import multistep_target
 from gymnasium import spaces
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.env_util import make_vec_env
@@ -255,10 +256,10 @@ def test_chunked_targets_equal_the_per_row_targets_with_fewer_network_rows(algo,
     ent_coef = th.tensor(0.3) if algo in (SACMultiStep, TQCMultiStep) else None
     counter = RowCounter(target_network(model))
     th.manual_seed(7)
-    chunked = model._multistep_target(data, ent_coef)
+    chunked = multistep_target(model, data, ent_coef)
     chunked_rows, counter.rows = counter.rows, 0
     th.manual_seed(7)
-    per_row = model._multistep_target(data._replace(steps=None), ent_coef)
+    per_row = multistep_target(model, data._replace(steps=None), ent_coef)
     per_row_rows = counter.rows
     counter.close()
     th.testing.assert_close(chunked.targets, per_row.targets, rtol=1e-5, atol=1e-5)

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import multistep_target
 from gymnasium import spaces
 from stable_baselines3.common.noise import NormalActionNoise
 
@@ -53,7 +54,7 @@ def test_updates_on_cuda(algo, env_id, operator, tmp_path):
         assert np.isfinite(model.replay_buffer.log_probs[:90]).all()  # collected on the GPU, stored on the host
     data = model.replay_buffer.sample(8)
     assert all(tensor.is_cuda for tensor in data)
-    result = model._multistep_target(data, th.ones(1, device="cuda") if algo in (SACMultiStep, TQCMultiStep) else None)
+    result = multistep_target(model, data, th.ones(1, device="cuda") if algo in (SACMultiStep, TQCMultiStep) else None)
     assert result.targets.is_cuda and th.isfinite(result.targets).all()
 
     state = random_state(model)

@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 from conftest import zoo_env
 
+from sb3_t4.algorithms.backbones import BACKBONES
+
 pytest.importorskip("sphinx")
 pytest.importorskip("myst_parser")
 pytest.importorskip("sphinx_rtd_theme")
@@ -44,8 +46,10 @@ def test_docs_build_without_warnings_and_their_examples_run(tmp_path):
     pages = {path.relative_to(tmp_path / "html").as_posix() for path in (tmp_path / "html").rglob("*.html")}
     for page in ("index.html", "operators.html", "changelog.html", "results.html", "api/operators.html"):
         assert page in pages, page
-    for backbone in ("sac", "td3", "dqn", "qrdqn"):
-        assert f"algorithms/{backbone}.html" in pages
+    index = (tmp_path / "html" / "algorithms" / "index.html").read_text()
+    for row in BACKBONES.values():  # a page per backbone of the registry, each in the generated table
+        assert f"algorithms/{row.name}.html" in pages, row.name
+        assert f'href="{row.name}.html"' in index and f"{row.name}_retrace" in index, row.name
     for operator in ("one_step", "nstep", "pql", "retrace", "t4"):
         assert f"operators/{operator}.html" in pages
     contract = (tmp_path / "html" / "operators.html").read_text()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,8 @@ import torch as th
 from conftest import zoo_env
 
 from sb3_t4 import DQNMultiStep, SACMultiStep, SequenceReplayBuffer
+from sb3_t4.algorithms.backbones import BACKBONES as REGISTRY
+from sb3_t4.algorithms.backbones import backbone_of
 from sb3_t4.operators import OPERATORS, TraceOperator, Traces, later_valid, register_operator
 from sb3_t4.zoo.algorithms import BACKBONES
 
@@ -305,6 +308,89 @@ def test_the_tabular_lab_loads_no_algorithm_and_no_stable_baselines3():
 def test_the_package_exports_each_name_from_its_home():
     import sb3_t4
 
-    assert set(sb3_t4.__all__) == set(sb3_t4._HOMES) | {"__version__"}
-    for name, home in sb3_t4._HOMES.items():
+    homes = sb3_t4._homes()
+    assert set(sb3_t4.__all__) == set(homes) | {"__version__"}
+    assert {row.class_name for row in REGISTRY.values()} <= set(homes)  # the backbone classes, from the registry
+    for name, home in homes.items():
         assert getattr(sb3_t4, name) is getattr(importlib.import_module(home), name)
+
+
+# ---------------------------------------------------------------------------------- one place per backbone
+
+REPO = PACKAGE.parent
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_a_backbone_is_its_module_and_its_registry_row(name):
+    """What lists the backbones reads the registry row; the row's module defines the class, which extends its parent."""
+    import sb3_t4
+    import sb3_t4.algorithms
+    from sb3_t4.zoo import ZOO_ALGOS
+    from sb3_t4.zoo.samplers import N_STEPS_BACKBONES
+
+    row = REGISTRY[name]
+    cls = row.load()
+    parent = row.load_parent()
+    assert (cls.__module__, cls.__name__) == (row.module, row.class_name) and cls._backbone is parent
+    assert backbone_of(cls) is row and getattr(sb3_t4, row.class_name) is cls
+    assert getattr(sb3_t4.algorithms, row.class_name) is cls
+    # RL Zoo: the class itself (operator settable) and one class per other operator, named after the label
+    assert ZOO_ALGOS[f"{name}_t4"].cls is cls
+    for operator, operator_cls in OPERATORS.items():
+        if operator not in ("one_step", "t4"):
+            zoo_algo = ZOO_ALGOS[f"{name}_{operator}"]
+            assert zoo_algo.backbone == name and zoo_algo.cls.__name__ == f"{row.label}{operator_cls.__name__}"
+            assert issubclass(zoo_algo.cls, cls)
+        if operator != "one_step":  # the packaged YAML of the built-in operators
+            assert (REPO / "hyperparams" / f"{name}_{operator}.yml").is_file()
+    # the trace-only search space's n-step baselines: SB3's n_steps of the parent
+    assert (name in N_STEPS_BACKBONES) == row.n_steps_baseline
+    assert not row.n_steps_baseline or "n_steps" in inspect.signature(parent).parameters
+    # where the parent updates its target networks (ParallelTrainCallback trains the ones updated in train)
+    assert row.target_update in ("train", "on_step", None) and row.parallel_training == (row.target_update != "on_step")
+    # its documentation page, which the algorithms' index lists from the registry
+    page = (REPO / "docs" / "algorithms" / f"{name}.rst").read_text()
+    assert f".. autoclass:: sb3_t4.{row.class_name}" in page
+
+
+def _named_in_code(path: Path, names: set[str]) -> list[str]:
+    """The names of ``names`` that ``path`` uses as an identifier, an import or a string (docstrings aside)."""
+    import ast
+
+    tree = ast.parse(path.read_text())
+    docstrings = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docstrings.add(id(first.value))
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            found.append(node.value)
+        elif isinstance(node, ast.Name):
+            found.append(node.id)
+        elif isinstance(node, ast.Attribute):
+            found.append(node.attr)
+        elif isinstance(node, ast.alias):
+            found.append(node.name.rsplit(".", 1)[-1])
+    return sorted({name for name in found if name in names})
+
+
+def test_no_module_lists_the_backbones_but_the_registry():
+    """
+    Outside the registry and each backbone's own module, the package names no backbone (its class, zoo name or
+    parent): what needs the backbones reads the registry. The experiments (which backbones a preset compares) and the
+    ``python -m sb3_t4`` demo (SAC) choose theirs.
+    """
+    names = {name for row in REGISTRY.values() for name in (row.name, row.class_name, row.label)}
+    allowed = {PACKAGE / "algorithms" / "backbones.py", PACKAGE / "__main__.py"}
+    allowed |= {PACKAGE / "algorithms" / f"{row.name}.py" for row in REGISTRY.values()}
+    offenders = {}
+    for path in PACKAGE.rglob("*.py"):
+        if path in allowed or (PACKAGE / "experiments") in path.parents:
+            continue
+        own = _named_in_code(path, names)
+        if own:
+            offenders[path.relative_to(PACKAGE).as_posix()] = own
+    assert not offenders

@@ -31,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from conftest import multistep_target
 from gymnasium import spaces
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.env_util import make_vec_env
@@ -329,7 +330,7 @@ def _compare(backbone: str, operator: str, cap_length: int, kind: str, dict_obs:
     monkeypatch.setattr(op, "traces", lambda mask, **kwargs: traces(mask, **{**kwargs, "uniform": uniform}))
     ent_coef = 0.3 if backbone in ("sac", "tqc") else None
 
-    result = model._multistep_target(data, None if ent_coef is None else th.tensor(ent_coef))
+    result = multistep_target(model, data, None if ent_coef is None else th.tensor(ent_coef))
     expected = [reference_target(model, data, b, uniform, ent_coef or 0.0) for b in range(batch)]
 
     targets = result.targets.double().reshape(batch, -1).numpy()

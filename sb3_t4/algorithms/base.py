@@ -1,10 +1,10 @@
 """
 What every multi-step backbone shares, whatever its action space: the trace arguments and the operator, ``log beta`` of
-each executed action for the buffer, the one path of the targets (in the row dialect of :mod:`sb3_t4.algorithms.rows`),
-the trace statistics and persistence.
+each executed action for the buffer, the sampling of segments, the trace statistics and persistence.
 
-The continuous-action part (Box densities, the stacked twin-critic pass) is :mod:`sb3_t4.algorithms.continuous`,
-the discrete one (epsilon-greedy densities, greedy targets) :mod:`sb3_t4.algorithms.discrete`.
+The behaviour densities of each action space are :mod:`sb3_t4.algorithms.continuous` and
+:mod:`sb3_t4.algorithms.discrete`; each backbone's module writes its own ``train`` and critic target, in the row dialect
+of :mod:`sb3_t4.algorithms.rows`.
 """
 
 from __future__ import annotations
@@ -26,11 +26,10 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_t4.algorithms.rows import SegmentRows, TargetBatch, TargetPlan, TargetPolicy, plan_rows, put_rows
 from sb3_t4.buffers import SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import TRACE_ARGUMENTS, TraceOperator, TraceResult, make_operator, operator_class, operator_options
 
-__all__ = ["MultiStepMixin", "fused_adam_supported", "random_state", "set_random_state"]
+__all__ = ["MultiStepMixin", "fused_adam_supported", "random_state", "set_random_state", "use_fused_adam"]
 
 _Self = TypeVar("_Self", bound="MultiStepMixin")
 
@@ -45,20 +44,21 @@ else:
 
 class MultiStepMixin(_Host):
     """
-    The multi-step part of :class:`~sb3_t4.SACMultiStep`, :class:`~sb3_t4.TD3MultiStep`,
-    :class:`~sb3_t4.DQNMultiStep` and :class:`~sb3_t4.QRDQNMultiStep`, placed before the SB3 algorithm in the bases.
+    The multi-step part of every backbone (:data:`sb3_t4.algorithms.backbones.BACKBONES`), placed before the SB3
+    algorithm in the bases.
 
     - builds the trace operator with the algorithm's own ``gamma`` and the operator's own options
       (``operator_kwargs``);
     - records ``log beta(a | s)`` of every executed action beside it in the buffer;
-    - computes the target of each segment by one path (:meth:`_multistep_target`), whose networks the backbone
-      evaluates (:meth:`_target_policy`, :meth:`_target_values`); with ``chunk_length`` C > 1 the segments are sampled
-      in chunks of C consecutive starts and those networks see each stored step of a batch once;
+    - samples the segments of a gradient step (:meth:`_sample_segments`; with ``chunk_length`` C > 1 in chunks of C
+      consecutive starts);
+    - keeps the parent's optimizer, made torch's fused implementation where that is the same optimizer with the same
+      settings (:meth:`_setup_model`);
     - logs ``train/trace_length``, ``train/trace_coef``, for T4 ``train/disagreement`` and, with chunks,
-      ``train/target_steps`` (stored steps evaluated per segment).
+      ``train/target_steps`` (stored steps evaluated per segment), from what the backbone's ``train`` accumulates.
 
-    A backbone implements :meth:`_sample_with_log_prob` (through the continuous or discrete mixin),
-    :meth:`_target_policy` and :meth:`_target_values`.
+    A backbone implements :meth:`_sample_with_log_prob` (through the continuous or discrete mixin) and its ``train``,
+    whose critic target (its ``_multistep_target``) it writes top to bottom in its own module.
     """
 
     operator: str | TraceOperator
@@ -187,15 +187,10 @@ class MultiStepMixin(_Host):
             # SB3's idiom for a model loaded for inference (``load(path, buffer_size=1)``, as RL Zoo's enjoy does):
             # the smallest buffer that holds a segment (construction refuses cap_length >= buffer_size)
             self.buffer_size = self.n_envs * (self.cap_length + 1)
+        super()._setup_model()
         explicit = self.policy_kwargs
         if "optimizer_class" not in explicit and "optimizer_kwargs" not in explicit and fused_adam_supported(self.device):
-            # torch's fused Adam: the same update as the default Adam, computed in a few kernels instead of a loop
-            # over parameters. Only the policy built now gets it: the saved policy_kwargs stay the user's.
-            self.policy_kwargs = {**explicit, "optimizer_kwargs": {"fused": True}}
-        try:
-            super()._setup_model()
-        finally:
-            self.policy_kwargs = explicit
+            use_fused_adam(self.policy)
         self._build_operator()
 
     def _build_operator(self) -> None:
@@ -303,53 +298,6 @@ class MultiStepMixin(_Host):
         return self.replay_buffer.sample(
             batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length, chunk_length=self.chunk_length
         )
-
-    @th.no_grad()
-    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor | None = None) -> TraceResult:
-        """
-        The operator's target for each segment of ``data``, without gradient: the one path of every backbone.
-
-        1. ``log pi`` at ``s_1 .. s_{L-1}`` when the operator reads it (:meth:`_target_policy`, on the valid rows);
-        2. the operator's traces (for T4, its draws and truncation points);
-        3. the values the operator reads on the rows those traces reach (:func:`~sb3_t4.algorithms.rows.plan_rows`,
-           :meth:`_target_values`): ``V(s_{i+1})`` at the bootstrap rows, ``Qbar(s_j, a_j)`` at the steps;
-        4. the operator's returns (:meth:`~sb3_t4.operators.TraceOperator.complete`; a ``closed_form`` operator gets
-           the one bootstrap value per segment it reads).
-
-        :param data: ``[B, K]`` segments from the buffer
-        :param ent_coef: SAC's entropy coefficient (``None`` for the backbones without one)
-        :return: the operator's result; ``targets`` is ``[B]``, or ``[B, N]`` for a critic with ``N`` quantiles
-        """
-        op = self.trace_operator
-        batch = TargetBatch(data, SegmentRows(data.mask > 0, data.steps), ent_coef)
-        self._target_steps += batch.rows.valid.numel()
-        if op.reads_target_policy:
-            batch.policy = self._target_policy(batch)
-        log_pi = None if batch.policy is None else batch.rows.to_steps(batch.policy.log_pi)
-        traces = op.traces(batch.rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
-        plan = plan_rows(op, traces)
-        values, q_values = self._target_values(batch, plan)
-        if op.closed_form:
-            return op.complete(traces, data.rewards, data.terminations, data.mask, lengths=plan.lengths, last_values=values)
-        shape = batch.rows.shape
-        next_values = put_rows(shape, plan.v_index, values, every_row=plan.v_every_row)
-        q_taken = None if plan.q_index is None or q_values is None else put_rows(shape, plan.q_index, q_values)
-        return op.complete(traces, data.rewards, data.terminations, data.mask, next_values, q_taken, plan.lengths)
-
-    @abstractmethod
-    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
-        """
-        The target policy's ``log pi(a_{i+1} | s_{i+1})`` on the valid rows ``i`` (``a_{i+1}``:
-        ``batch.rows.successors(batch.data.actions)``), and what was computed on the way, which
-        :meth:`_target_values` may reuse (it finds it in ``batch.policy``).
-        """
-
-    @abstractmethod
-    def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
-        """
-        ``V(s_{i+1})`` on the bootstrap rows ``plan.v_index`` ``[n_v(, N)]`` and ``Qbar(s_j, a_j)`` on the steps
-        ``plan.q_index`` ``[n_q(, N)]`` (``None`` when ``plan.q_index`` is), in the order of the indices.
-        """
 
     def _reset_trace_stats(self) -> None:
         # Running sums over the gradient steps of one train() call, kept as tensors (no device sync per step):
@@ -491,6 +439,22 @@ def fused_adam_supported(device: th.device | str) -> bool:
     except (RuntimeError, TypeError, ValueError):
         return False
     return True
+
+
+def use_fused_adam(policy: th.nn.Module) -> None:
+    """
+    Every optimizer of ``policy`` (and of its modules: the actor's, the critic's) that is torch's ``Adam`` as the
+    parent built it, with ``fused`` left unset and no step taken, replaced by torch's fused Adam with the same parameter
+    groups and settings (learning rate, betas, eps, ...): the same update, computed in a few kernels instead of a loop
+    over parameters. Any other optimizer is kept, so that no parent default changes (CrossQ's Adam betas stay
+    (0.5, 0.999)); the policy's saved ``optimizer_kwargs`` stay the parent's.
+    """
+    for module in policy.modules():
+        optimizer = getattr(module, "optimizer", None)
+        if type(optimizer) is not th.optim.Adam or optimizer.defaults.get("fused") is not None or optimizer.state:
+            continue
+        groups = [{key: value for key, value in group.items() if key != "fused"} for group in optimizer.param_groups]
+        module.optimizer = th.optim.Adam(groups, **{**optimizer.defaults, "fused": True})
 
 
 def _with_deprecated_disagreement(

@@ -1,12 +1,13 @@
 """
-The continuous-action (Box) part of the multi-step backbones SAC and TD3: ``log beta`` of the stored actions,
-including SB3's uniform warm-up and Gaussian action noise, and the stacked pass of the twin target critic.
+The behaviour densities of the Box backbones: ``log beta`` of the stored actions, including SB3's uniform warm-up and
+Gaussian action noise (:class:`ContinuousMultiStepMixin`), and that of SB3's squashed-Gaussian actor with an entropy
+bonus, SAC's (:class:`SoftActorMixin`). The targets are each backbone's own (its module).
 """
 
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import cast
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -15,25 +16,28 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.preprocessing import get_action_dim
 
 from sb3_t4.algorithms.base import MultiStepMixin
-from sb3_t4.algorithms.rows import TargetBatch, TargetPlan, take_rows
-from sb3_t4.buffers import Observations
-from sb3_t4.densities import is_gaussian_noise, noise_gaussian, uniform_log_prob, uniform_plus_noise_log_prob
+from sb3_t4.densities import (
+    is_gaussian_noise,
+    noise_gaussian,
+    squashed_gaussian_log_prob_np,
+    uniform_log_prob,
+    uniform_plus_noise_log_prob,
+)
 from sb3_t4.operators import TraceOperator, operator_class
 
-__all__ = ["ContinuousMultiStepMixin", "check_behaviour_noise"]
+__all__ = ["ContinuousMultiStepMixin", "SoftActorMixin", "check_behaviour_noise"]
 
 
 class ContinuousMultiStepMixin(MultiStepMixin):
     """
-    :class:`~sb3_t4.algorithms.base.MultiStepMixin` for Box actions (SAC, TD3).
+    :class:`~sb3_t4.algorithms.base.MultiStepMixin` for Box actions.
 
     ``log beta`` of a buffer action: SB3's uniform warm-up draw on ``[-1, 1]^d`` (convolved with the
     action noise, if any), then the density of the backbone's action selection (:meth:`_act_with_log_prob`), computed
     in the pass that selects the action.
     """
 
-    # the backbone's (SAC's, TD3's)
-    critic_target: th.nn.Module  # the twin target critic
+    # the backbone's
     actor: th.nn.Module
     action_space: spaces.Box
 
@@ -97,52 +101,6 @@ class ContinuousMultiStepMixin(MultiStepMixin):
         :param noise: mean and std ``[n_envs, d]`` of the action noise's next draw (``None`` without noise)
         """
 
-    @abstractmethod
-    def _bootstrap_actions(
-        self, batch: TargetBatch, v_index: th.Tensor, next_observations: Observations
-    ) -> tuple[th.Tensor, th.Tensor | None]:
-        """
-        The actions ``a~`` at ``s_{i+1}`` of the bootstrap rows ``v_index`` ``[n_v, d]`` that ``V`` evaluates the
-        target critic at, and what ``V`` adds to ``min_k Qbar_k(s_{i+1}, a~)`` (``[n_v]``; ``None`` for nothing).
-
-        :param next_observations: ``s_{i+1}`` of those rows, in their order (``[n_v, *obs]``, or a dict of them)
-        """
-
-    def _target_values(self, batch: TargetBatch, plan: TargetPlan) -> tuple[th.Tensor, th.Tensor | None]:
-        """
-        :meth:`_target_critic` (``min_k Qbar_k``, or TQC's atoms) at ``(s_{i+1}, a~)`` on the bootstrap rows (plus the
-        backbone's term, SAC's entropy) and at the stored ``(s_j, a_j)`` on the steps, in one stacked pass of the target
-        critic.
-        """
-        data, rows = batch.data, batch.rows
-        # once per stored step where the segments share steps (chunks; without them, every row as it is)
-        v_rows, v_back = rows.distinct(plan.v_index)
-        # (v_back is None: the rows are v_index itself, in its order, so the plan's guarantee holds for them)
-        observations = take_rows(data.next_observations, v_rows, every_row=plan.v_every_row and v_back is None)
-        next_actions, extra = self._bootstrap_actions(batch, v_rows, observations)
-        actions = next_actions
-        q_back = None
-        if plan.q_index is not None:  # (th.cat also joins DictObs, key by key)
-            q_rows, q_back = rows.distinct(plan.q_index)
-            observations = th.cat([cast(th.Tensor, observations), cast(th.Tensor, take_rows(data.observations, q_rows))])
-            actions = th.cat([actions, cast(th.Tensor, take_rows(data.actions, q_rows))])
-        values = self._target_critic(cast(th.Tensor, observations), actions)
-        n_bootstrap = next_actions.shape[0]
-        bootstrap = values[:n_bootstrap]
-        if extra is not None:  # (on every atom of a distributional critic)
-            bootstrap = bootstrap + extra.reshape(-1, *([1] * (bootstrap.dim() - 1)))
-        q_taken = None if plan.q_index is None else values[n_bootstrap:]
-        return _back(bootstrap, v_back), None if q_taken is None else _back(q_taken, q_back)
-
-    def _target_critic(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """The target critic's value at ``(s, a)``: ``min_k Qbar_k`` of the twin target critic ``[n]`` (SAC, TD3)."""
-        return th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
-
-
-def _back(values: th.Tensor, inverse: th.Tensor | None) -> th.Tensor:
-    """Values computed once per stored step, back in the order of the rows they were reduced from."""
-    return values if inverse is None else values[inverse]
-
 
 def check_behaviour_noise(operator: str | TraceOperator, action_noise: ActionNoise | None) -> None:
     """Refuse action noise whose density is unknown when the operator reads the behaviour policy."""
@@ -152,3 +110,45 @@ def check_behaviour_noise(operator: str | TraceOperator, action_noise: ActionNoi
             f"operator {cls.name!r} reads the behaviour log-probability, which is unknown for "
             f"{type(action_noise).__name__}; use NormalActionNoise, OrnsteinUhlenbeckActionNoise or no noise"
         )
+
+
+class SoftActorMixin(ContinuousMultiStepMixin):
+    """
+    The behaviour density of SB3's squashed-Gaussian actor with an entropy bonus, for the backbones whose actor it is
+    (SAC's family; one with batch normalisation acts in evaluation mode): the refusals of the densities it cannot give
+    (gSDE, extra action noise) and ``log beta`` of the executed action from the acting pass. Each backbone evaluates
+    ``log pi`` and its bootstrap samples in its own target.
+    """
+
+    use_sde: bool
+
+    def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
+        if operator_class(operator).reads & {"log_mu", "log_pi"}:
+            if arguments["use_sde"]:
+                raise ValueError(
+                    f"operator {operator_class(operator).name!r} reads policy densities, which gSDE's correlated "
+                    "exploration does not provide; use use_sde=False or operator='nstep'/'pql'/'one_step'"
+                )
+            if arguments["action_noise"] is not None:
+                raise ValueError(
+                    f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for "
+                    f"{self._backbone.__name__} with extra action noise (a squashed Gaussian convolved with the noise); "
+                    "use action_noise=None"
+                )
+
+    def _act_with_log_prob(
+        self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # As SAC.predict: the squashed Gaussian's sample; log beta is its density at the stored (float32) action
+        # (evaluated in numpy: the few values of one env step cost less there than the torch dispatch of the formula)
+        self._evaluation_mode()
+        with th.no_grad():
+            mean, log_std, kwargs = self.actor.get_action_dist_params(self._observation_tensor())
+            dist = self.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
+            buffer_action = self._scaled_policy_action(dist.get_actions(deterministic=False), action_noise)
+        if self.use_sde or action_noise is not None:  # unknown density (refused for the operators that read it)
+            return buffer_action, np.full(buffer_action.shape[0], np.nan, dtype=np.float32)
+        log_prob = squashed_gaussian_log_prob_np(
+            buffer_action.astype(np.float32), mean.cpu().numpy(), log_std.cpu().numpy(), self.actor.action_dist.epsilon
+        )
+        return buffer_action, log_prob.astype(np.float32)

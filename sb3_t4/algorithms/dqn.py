@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
 
 from sb3_t4.algorithms.discrete import DiscreteMultiStepMixin
+from sb3_t4.algorithms.rows import SegmentRows, plan_rows, take_rows
 from sb3_t4.buffers import SequenceSamples
+from sb3_t4.operators import TraceResult
 
 __all__ = ["DQNMultiStep"]
 
@@ -48,13 +53,76 @@ class DQNMultiStep(DiscreteMultiStepMixin, DQN):
     policy: DQNPolicy
     _default_tb_log_name = "DQNMultiStep"
 
-    def _target_values_at(self, observations: th.Tensor) -> th.Tensor:
-        return self.q_net_target(observations)[:, None, :]
-
     def _online_greedy(self, observations: th.Tensor) -> th.Tensor:
         return self.q_net(observations).argmax(dim=1)
 
-    def _loss(self, data: SequenceSamples, targets: th.Tensor) -> th.Tensor:
-        """DQN's Huber loss at ``(s_0, a_0)`` against the targets ``[B, 1]``."""
-        current = th.gather(self.q_net(data.observations[:, 0]), dim=1, index=data.actions[:, 0].long())
-        return F.smooth_l1_loss(current, targets)
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """As :meth:`stable_baselines3.DQN.train`, except the target comes from :meth:`_multistep_target`."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+
+        losses = []
+        for _ in range(gradient_steps):
+            replay_data = self._sample_segments(batch_size)
+
+            with th.no_grad():
+                result = self._multistep_target(replay_data)
+                target_q_values = result.targets.reshape(-1, 1)
+            self._accumulate_trace_stats(result, replay_data.mask)
+
+            # Get current Q-values estimates at (s_0, a_0) of each segment
+            current_q_values = self.q_net(replay_data.observations[:, 0])
+            current_q_values = th.gather(current_q_values, dim=1, index=replay_data.actions[:, 0].long())
+
+            # Compute Huber loss (less sensitive to outliers)
+            loss = F.smooth_l1_loss(current_q_values, target_q_values)
+            losses.append(loss.item())
+
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+
+        self._n_updates += gradient_steps
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", np.mean(losses))
+        self._record_trace_stats()
+
+    @th.no_grad()
+    def _multistep_target(self, data: SequenceSamples) -> TraceResult:
+        """
+        SB3's DQN target, ``r + gamma (1 - done) max_a Qbar(s', a)``, for every value the operator reads
+        (docs/operators.md, section 2): ``V(s_{i+1})`` at the bootstrap rows, ``Qbar(s_j, a_j)`` at the steps the
+        traces reach and, for the traces, ``log pi(a_j | s_j)`` of the greedy policy of the target network (0 at its
+        greedy action, ``-inf`` elsewhere).
+
+        :param data: ``[B, K]`` segments from the buffer
+        :return: the operator's result; ``targets`` is ``[B]``
+        """
+        op = self.trace_operator
+        rows = SegmentRows(data.mask > 0, data.steps)  # the valid rows: one per stored step with chunks
+        self._target_steps += rows.valid.numel()
+        # Operators that read pi or Qbar(s_j, a_j): one target-network pass over the valid rows (s_j is s_{i+1} of row
+        # j - 1), which gives pi, V and Qbar alike
+        values, log_pi = None, None
+        if op.reads_target_policy or "q_taken" in op.reads:
+            values = self.q_net_target(rows.valid_rows.take(data.next_observations))  # [n_valid, A]
+            if op.reads_target_policy:  # greedy for the target network: log pi(a_{i+1} | s_{i+1}) is 0 or -inf
+                successors = rows.successors(data.actions).reshape(-1).long()  # a_{i+1} beside s_{i+1}
+                log_pi = rows.to_steps(th.where(successors == values.argmax(dim=1), 0.0, -math.inf))
+        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
+        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        if values is None:
+            # Compute the next Q-values using the target network, at the bootstrap rows only
+            bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)
+            next_q_values = self.q_net_target(bootstrap.take(data.next_observations))
+            # Follow greedy policy: use the one with the highest value
+            return plan.complete(data, bootstrap.back(next_q_values.max(dim=1).values))
+        next_q_values = values[rows.position(plan.v_index)].max(dim=1).values
+        q_taken = None
+        if plan.q_index is not None:  # Qbar(s_j, a_j): the stored action's value at s_j, row j - 1's s_{i+1}
+            taken = take_rows(data.actions, plan.q_index).long()  # [n_q, 1]
+            q_taken = th.gather(values[rows.position(plan.q_index - 1)], dim=1, index=taken).squeeze(dim=1)
+        return plan.complete(data, next_q_values, q_taken)

@@ -20,19 +20,17 @@ the stored steps, and those of :meth:`SegmentRows.successors` are shifted by one
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import torch as th
 
 from sb3_t4.buffers import DictObs, Observations, SequenceSamples
-from sb3_t4.operators import TraceOperator, Traces, effective_lengths
+from sb3_t4.operators import TraceOperator, TraceResult, Traces, effective_lengths
 
 __all__ = [
+    "RowSet",
     "SegmentRows",
-    "TargetBatch",
     "TargetPlan",
-    "TargetPolicy",
     "flat_rows",
     "plan_rows",
     "put_rows",
@@ -98,6 +96,25 @@ def put_successors(shape: tuple[int, int], index: th.Tensor, values: th.Tensor) 
     out = th.full((batch * (k + 1), *values.shape[1:]), float("nan"), dtype=values.dtype, device=values.device)
     out.index_copy_(0, index + index // k + 1, values)  # row b, column i + 1 of a [B, K + 1] layout
     return out.reshape(batch, k + 1, *values.shape[1:])[:, :k]
+
+
+class RowSet(NamedTuple):
+    """
+    The rows a network is evaluated on for a list of rows (:meth:`SegmentRows.select`): one per stored step where the
+    segments share steps (chunks), the list itself otherwise; :meth:`back` puts the values in the list's order.
+    """
+
+    index: th.Tensor  # [n] flat rows b * K + i to evaluate, in evaluation order
+    inverse: th.Tensor | None = None  # [len(list)] where each row of the list finds its value; None: index is the list
+    every_row: bool = False  # index is exactly arange(B * K), every row in order: take() skips its gather
+
+    def take(self, x: Observations) -> Observations:
+        """The entries of a ``[B, K, *extra]`` tensor (or dict of them) at :attr:`index`: ``[n, *extra]``."""
+        return take_rows(x, self.index, every_row=self.every_row)
+
+    def back(self, values: th.Tensor) -> th.Tensor:
+        """Values computed on :attr:`index` ``[n, *extra]``, in the order of the list the rows were selected for."""
+        return values if self.inverse is None else values[self.inverse]
 
 
 class SegmentRows:
@@ -167,6 +184,21 @@ class SegmentRows:
         rank = reached.cumsum(0) - 1
         return self.valid[reached], rank[position]
 
+    def select(self, index: th.Tensor, every_row: bool = False) -> RowSet:
+        """
+        The rows to evaluate for the valid flat rows ``index``: :meth:`distinct`'s, as a :class:`RowSet`.
+
+        :param every_row: the producer of ``index`` guarantees that it is ``arange(B * K)`` (:attr:`TargetPlan.v_every_row`);
+            kept only where the rows are ``index`` itself, in its order (no chunks)
+        """
+        reduced, inverse = self.distinct(index)
+        return RowSet(reduced, inverse, every_row and inverse is None)
+
+    @property
+    def valid_rows(self) -> RowSet:
+        """:attr:`valid` as a :class:`RowSet` (one row per stored step with chunks; gather-free when every row is valid)."""
+        return RowSet(self.valid, None, self.valid_every_row)
+
     def successors(self, x: th.Tensor) -> th.Tensor:
         """``x[b, i + 1]`` beside each row ``i`` of :attr:`valid` (``a_{i+1}`` beside ``s_{i+1}``), ``[n, *extra]``."""
         # a shifted index, gathered even when it has B * K entries (row K - 1 reads the next segment: dropped by to_steps)
@@ -179,31 +211,32 @@ class SegmentRows:
         return put_successors(self.shape, self.all_valid, values)
 
 
-class TargetPolicy(NamedTuple):
-    """The target policy at ``s_{i+1}`` of the valid rows (a backbone's ``_target_policy``)."""
-
-    log_pi: th.Tensor  # [n_valid] log pi(a_{i+1} | s_{i+1})
-    state: Any  # what the backbone computed on the way (a distribution, the target actor's means, Q-values)
-
-
-@dataclasses.dataclass
-class TargetBatch:
-    """A batch of segments on its way to its targets: what a backbone's evaluations read."""
-
-    data: SequenceSamples  # [B, K] segments from the buffer
-    rows: SegmentRows
-    ent_coef: th.Tensor | None = None  # SAC's entropy coefficient
-    policy: TargetPolicy | None = None  # the target policy on the valid rows, once evaluated
-
-
 class TargetPlan(NamedTuple):
-    """The rows an operator reads, once its traces are drawn."""
+    """The rows an operator reads, once its traces are drawn (:func:`plan_rows`), and its returns from their values."""
 
     traces: Traces
     lengths: th.Tensor  # [B] int64, the effective lengths E
     v_index: th.Tensor  # [n_v] the bootstrap rows i (V(s_{i+1}) is read), flat
     q_index: th.Tensor | None  # [n_q] the steps j (Qbar(s_j, a_j) is read), flat; None when q_taken is not read
     v_every_row: bool = False  # v_index is exactly arange(B * K), every row in order (take_rows, put_rows)
+    operator: TraceOperator | None = None  # the operator whose traces these are
+
+    def complete(self, data: SequenceSamples, next_values: th.Tensor, q_taken: th.Tensor | None = None) -> TraceResult:
+        """
+        The operator's targets (:meth:`~sb3_t4.operators.TraceOperator.complete`) from the values on the plan's rows,
+        in the order of the indices: ``V(s_{i+1})`` at :attr:`v_index` ``[n_v(, N)]`` and ``Qbar(s_j, a_j)`` at
+        :attr:`q_index` ``[n_q(, N)]`` (``None`` when the operator does not read it). A ``closed_form`` operator takes
+        the one bootstrap value per segment as it is; the others get ``[B, K(, N)]`` values, NaN on the rows not read.
+        """
+        op = self.operator
+        assert op is not None, "a plan of plan_rows knows its operator"
+        rewards, terminations, mask = data.rewards, data.terminations, data.mask
+        if op.closed_form:
+            return op.complete(self.traces, rewards, terminations, mask, lengths=self.lengths, last_values=next_values)
+        shape = (mask.shape[0], mask.shape[1])
+        values = put_rows(shape, self.v_index, next_values, every_row=self.v_every_row)
+        steps = None if self.q_index is None or q_taken is None else put_rows(shape, self.q_index, q_taken)
+        return op.complete(self.traces, rewards, terminations, mask, values, steps, self.lengths)
 
 
 def plan_rows(operator: TraceOperator, traces: Traces) -> TargetPlan:
@@ -218,7 +251,7 @@ def plan_rows(operator: TraceOperator, traces: Traces) -> TargetPlan:
         lengths = th.ones(batch, dtype=th.long, device=coefs.device)
         no_rows = th.zeros(0, dtype=th.long, device=coefs.device)
         v_index = th.arange(batch, device=coefs.device)  # b * 1 + 0: every row, in order
-        return TargetPlan(traces, lengths, v_index, no_rows if reads_q else None, v_every_row=True)
+        return TargetPlan(traces, lengths, v_index, no_rows if reads_q else None, v_every_row=True, operator=operator)
     lengths = effective_lengths(coefs)  # [B]
     index = th.arange(k, device=coefs.device)[None, :]  # [1, K]
     every_row = False
@@ -228,4 +261,4 @@ def plan_rows(operator: TraceOperator, traces: Traces) -> TargetPlan:
     else:
         v_index = th.arange(batch, device=coefs.device) * k + (lengths - 1)  # B < B * K entries (K > 1 here)
     q_index = flat_rows((index >= 1) & (index < lengths[:, None])) if reads_q else None
-    return TargetPlan(traces, lengths, v_index, q_index, v_every_row=every_row)
+    return TargetPlan(traces, lengths, v_index, q_index, v_every_row=every_row, operator=operator)

@@ -2,100 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
-from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin
-from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
-from sb3_t4.buffers import Observations
-from sb3_t4.densities import squashed_gaussian_log_prob_np
-from sb3_t4.operators import TraceOperator, operator_class
+from sb3_t4.algorithms.continuous import SoftActorMixin
+from sb3_t4.algorithms.rows import SegmentRows, plan_rows
+from sb3_t4.buffers import SequenceSamples
+from sb3_t4.operators import TraceResult
 
-__all__ = ["SACMultiStep", "SoftActorMixin"]
-
-
-class SoftActorMixin(ContinuousMultiStepMixin):
-    """
-    The part of :class:`SACMultiStep` and :class:`~sb3_t4.TQCMultiStep` that comes from their shared actor, SB3's
-    squashed Gaussian with an entropy bonus: the refusals of the densities it cannot give, ``log beta`` of the executed
-    action from the acting pass, ``log pi`` of the stored actions under the current actor and the bootstrap sample
-    ``a~`` with its ``- alpha log pi(a~ | s)``. The backbone evaluates its target critic at ``a~``
-    (:meth:`_target_values`) and keeps its own ``train``.
-    """
-
-    def _check_backbone_arguments(self, operator: str | TraceOperator, arguments: dict[str, Any]) -> None:
-        if operator_class(operator).reads & {"log_mu", "log_pi"}:
-            if arguments["use_sde"]:
-                raise ValueError(
-                    f"operator {operator_class(operator).name!r} reads policy densities, which gSDE's correlated "
-                    "exploration does not provide; use use_sde=False or operator='nstep'/'pql'/'one_step'"
-                )
-            if arguments["action_noise"] is not None:
-                raise ValueError(
-                    f"operator {operator_class(operator).name!r} reads the behaviour density, which is unknown for "
-                    f"{self._backbone.__name__} with extra action noise (a squashed Gaussian convolved with the noise); "
-                    "use action_noise=None"
-                )
-
-    # ------------------------------------------------------------------ collection
-
-    def _act_with_log_prob(
-        self, action_noise: ActionNoise | None, noise: tuple[np.ndarray, np.ndarray] | None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        # As SAC.predict: the squashed Gaussian's sample; log beta is its density at the stored (float32) action
-        # (evaluated in numpy: the few values of one env step cost less there than the torch dispatch of the formula)
-        self._evaluation_mode()
-        with th.no_grad():
-            mean, log_std, kwargs = self.actor.get_action_dist_params(self._observation_tensor())
-            dist = self.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
-            buffer_action = self._scaled_policy_action(dist.get_actions(deterministic=False), action_noise)
-        if self.use_sde or action_noise is not None:  # unknown density (refused for the operators that read it)
-            return buffer_action, np.full(buffer_action.shape[0], np.nan, dtype=np.float32)
-        log_prob = squashed_gaussian_log_prob_np(
-            buffer_action.astype(np.float32), mean.cpu().numpy(), log_std.cpu().numpy(), self.actor.action_dist.epsilon
-        )
-        return buffer_action, log_prob.astype(np.float32)
-
-    # ------------------------------------------------------------------ training
-
-    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
-        """
-        ``log pi(a_{i+1} | s_{i+1})`` under the current actor, from one actor pass over the valid rows; the
-        distribution is kept, so that the bootstrap samples ``a~`` of :meth:`_bootstrap_actions` come from it.
-        """
-        data, rows = batch.data, batch.rows
-        observations = take_rows(data.next_observations, rows.valid, every_row=rows.valid_every_row)
-        mean, log_std, _ = self.actor.get_action_dist_params(observations)
-        dist = self.actor.action_dist.proba_distribution(mean, log_std)
-        return TargetPolicy(dist.log_prob(rows.successors(data.actions)), dist)
-
-    def _bootstrap_actions(
-        self, batch: TargetBatch, v_index: th.Tensor, next_observations: Observations
-    ) -> tuple[th.Tensor, th.Tensor | None]:
-        """
-        ``a~ ~ pi(. | s_{i+1})`` of the current actor and ``- alpha log pi(a~ | s_{i+1})``: the soft value of SB3's SAC
-        target, ``V(s) = min_k Qbar_k(s, a~) - alpha log pi(a~ | s)`` (TQC's: its truncated atoms at ``(s, a~)``, minus
-        the same term). Drawn from :meth:`_target_policy`'s distribution when there is one (one draw per valid row, kept
-        at the bootstrap rows), from an actor pass at the bootstrap rows otherwise (with gSDE, its latent features).
-        """
-        if batch.policy is None:
-            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(next_observations)
-            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
-        else:
-            dist = batch.policy.state
-            keep = batch.rows.position(v_index)
-            all_actions = dist.sample()
-            all_log_prob = dist.log_prob(all_actions, dist.gaussian_actions)
-            next_actions, next_log_prob = all_actions[keep], all_log_prob[keep]
-        assert batch.ent_coef is not None, "the soft value needs the entropy coefficient"
-        return next_actions, -(batch.ent_coef * next_log_prob)
+__all__ = ["SACMultiStep"]
 
 
 class SACMultiStep(SoftActorMixin, SAC):
@@ -207,3 +126,50 @@ class SACMultiStep(SoftActorMixin, SAC):
         if len(ent_coef_losses) > 0:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_trace_stats()
+
+    @th.no_grad()
+    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor) -> TraceResult:
+        """
+        SB3's SAC target, ``r + gamma (1 - done) (min_k Qbar_k(s', a~) - alpha log pi(a~ | s'))`` with ``a~ ~ pi(. | s')``
+        of the current actor, for every value the operator reads (docs/operators.md, section 2): ``V(s_{i+1})`` at the
+        bootstrap rows, ``Qbar(s_j, a_j)`` at the steps the traces reach, and ``log pi(a_j | s_j)`` for the traces.
+
+        :param data: ``[B, K]`` segments from the buffer
+        :param ent_coef: ``alpha``
+        :return: the operator's result; ``targets`` is ``[B]``
+        """
+        op = self.trace_operator
+        rows = SegmentRows(data.mask > 0, data.steps)  # the valid rows: one per stored step with chunks
+        self._target_steps += rows.valid.numel()
+        # The target policy pi at s_1 .. s_{L-1} (operators that read it): the current actor's log pi(a_j | s_j)
+        policy, log_pi = None, None
+        if op.reads_target_policy:
+            mean, log_std, _ = self.actor.get_action_dist_params(rows.valid_rows.take(data.next_observations))
+            policy = self.actor.action_dist.proba_distribution(mean, log_std)
+            log_pi = rows.to_steps(policy.log_prob(rows.successors(data.actions)))
+        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
+        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)
+        next_observations = bootstrap.take(data.next_observations)
+        # Select action according to policy: a~ at s_{i+1} of the bootstrap rows (from pi's distribution when it was
+        # evaluated: one draw per valid row, kept at the bootstrap rows; with gSDE, from its latent features)
+        if policy is None:
+            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(next_observations)
+            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
+        else:
+            keep = rows.position(bootstrap.index)
+            all_actions = policy.sample()
+            next_actions = all_actions[keep]
+            next_log_prob = policy.log_prob(all_actions, policy.gaussian_actions)[keep]
+        # Compute the next Q values: min over all critics targets, with Qbar(s_j, a_j) at the steps in the same pass
+        observations, actions = next_observations, next_actions
+        steps = None if plan.q_index is None else rows.select(plan.q_index)
+        if steps is not None:  # (th.cat also joins DictObs, key by key)
+            observations = th.cat([observations, steps.take(data.observations)])
+            actions = th.cat([actions, steps.take(data.actions)])
+        q_values = th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
+        # add entropy term
+        next_q_values = q_values[: next_actions.shape[0]] - ent_coef * next_log_prob
+        q_taken = None if steps is None else steps.back(q_values[next_actions.shape[0] :])
+        # the operator's returns: r + gamma (1 - done) V on one-step segments, its recursion on longer ones
+        return plan.complete(data, bootstrap.back(next_q_values), q_taken)

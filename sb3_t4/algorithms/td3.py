@@ -13,10 +13,10 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
-from sb3_t4.algorithms.rows import TargetBatch, TargetPolicy, take_rows
-from sb3_t4.buffers import Observations
+from sb3_t4.algorithms.rows import SegmentRows, plan_rows
+from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import clipped_gaussian_log_prob, clipped_gaussian_log_prob_np
-from sb3_t4.operators import TraceOperator, operator_class
+from sb3_t4.operators import TraceOperator, TraceResult, operator_class
 
 __all__ = ["TD3MultiStep"]
 
@@ -93,29 +93,6 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
 
     # ------------------------------------------------------------------ training
 
-    def _target_policy(self, batch: TargetBatch) -> TargetPolicy:
-        """
-        ``log pi(a_{i+1} | s_{i+1})``: the clipped Gaussian ``N(mubar(s_{i+1}), target_policy_noise^2)`` at the stored
-        action, from one target-actor pass over the valid rows; the means are kept for :meth:`_bootstrap_actions`.
-        """
-        data, rows = batch.data, batch.rows
-        observations = take_rows(data.next_observations, rows.valid, every_row=rows.valid_every_row)
-        means = self.actor_target(observations)  # [n_valid, d]
-        log_pi = clipped_gaussian_log_prob(rows.successors(data.actions), means, self.target_policy_noise)
-        return TargetPolicy(log_pi, means)
-
-    def _bootstrap_actions(
-        self, batch: TargetBatch, v_index: th.Tensor, next_observations: Observations
-    ) -> tuple[th.Tensor, th.Tensor | None]:
-        """SB3's TD3 target actions ``clip(mubar(s_{i+1}) + clip(eps, -c, c), -1, 1)``, ``eps ~ N(0, sigma^2)``."""
-        if batch.policy is None:
-            means = self.actor_target(next_observations)
-        else:
-            means = batch.policy.state[batch.rows.position(v_index)]
-        smoothing = th.empty_like(means).normal_(0, self.target_policy_noise)
-        smoothing = smoothing.clamp(-self.target_noise_clip, self.target_noise_clip)
-        return (means + smoothing).clamp(-1, 1), None
-
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """As :meth:`stable_baselines3.TD3.train`, except the critic target comes from :meth:`_multistep_target`."""
         self.policy.set_training_mode(True)
@@ -159,3 +136,46 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
             self.logger.record("train/actor_loss", np.mean(actor_losses))
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         self._record_trace_stats()
+
+    @th.no_grad()
+    def _multistep_target(self, data: SequenceSamples) -> TraceResult:
+        """
+        SB3's TD3 target, ``r + gamma (1 - done) min_k Qbar_k(s', clip(mubar(s') + clip(eps, -c, c), -1, 1))`` with
+        ``eps ~ N(0, target_policy_noise^2)``, for every value the operator reads (docs/operators.md, section 2):
+        ``V(s_{i+1})`` at the bootstrap rows, ``Qbar(s_j, a_j)`` at the steps the traces reach, and for the traces
+        ``log pi(a_j | s_j)``, the clipped Gaussian ``N(mubar(s_j), target_policy_noise^2)`` at the stored action.
+
+        :param data: ``[B, K]`` segments from the buffer
+        :return: the operator's result; ``targets`` is ``[B]``
+        """
+        op = self.trace_operator
+        rows = SegmentRows(data.mask > 0, data.steps)  # the valid rows: one per stored step with chunks
+        self._target_steps += rows.valid.numel()
+        # The target policy pi at s_1 .. s_{L-1} (operators that read it): the target actor's smoothed density
+        means, log_pi = None, None
+        if op.reads_target_policy:
+            means = self.actor_target(rows.valid_rows.take(data.next_observations))  # [n_valid, d]
+            log_pi = rows.to_steps(clipped_gaussian_log_prob(rows.successors(data.actions), means, self.target_policy_noise))
+        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
+        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)
+        next_observations = bootstrap.take(data.next_observations)
+        # Select action according to policy and add clipped noise (the target actor's means of pi, where evaluated)
+        if means is None:
+            means = self.actor_target(next_observations)
+        else:
+            means = means[rows.position(bootstrap.index)]
+        noise = th.empty_like(means).normal_(0, self.target_policy_noise)
+        noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+        next_actions = (means + noise).clamp(-1, 1)
+        # Compute the next Q-values: min over all critics targets, with Qbar(s_j, a_j) at the steps in the same pass
+        observations, actions = next_observations, next_actions
+        steps = None if plan.q_index is None else rows.select(plan.q_index)
+        if steps is not None:  # (th.cat also joins DictObs, key by key)
+            observations = th.cat([observations, steps.take(data.observations)])
+            actions = th.cat([actions, steps.take(data.actions)])
+        q_values = th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
+        next_q_values = q_values[: next_actions.shape[0]]
+        q_taken = None if steps is None else steps.back(q_values[next_actions.shape[0] :])
+        # the operator's returns: r + gamma (1 - done) V on one-step segments, its recursion on longer ones
+        return plan.complete(data, bootstrap.back(next_q_values), q_taken)

@@ -9,7 +9,10 @@ from sb3_contrib.common.utils import quantile_huber_loss
 from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_t4.algorithms.sac import SoftActorMixin
+from sb3_t4.algorithms.continuous import SoftActorMixin
+from sb3_t4.algorithms.rows import SegmentRows, plan_rows
+from sb3_t4.buffers import SequenceSamples
+from sb3_t4.operators import TraceResult
 
 __all__ = ["TQCMultiStep"]
 
@@ -61,15 +64,6 @@ class TQCMultiStep(SoftActorMixin, TQC):
     def n_target_atoms(self) -> int:
         """``N``, the atoms of a target: every critic's quantiles less the ``top_quantiles_to_drop_per_net`` of each."""
         return self.critic.quantiles_total - self.top_quantiles_to_drop_per_net * self.critic.n_critics
-
-    def _target_critic(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """
-        TQC's target atoms at ``(s, a)``: the target critics' quantiles pooled, sorted, the top dropped ``[n, N]``
-        (the continuous mixin's ``_target_values`` adds ``- alpha log pi`` to every atom of ``V``).
-        """
-        quantiles = self.critic_target(observations, actions)  # [n, n_critics, n_quantiles]
-        atoms, _ = th.sort(quantiles.reshape(quantiles.shape[0], -1))
-        return atoms[:, : self.n_target_atoms]
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """As :meth:`sb3_contrib.TQC.train`, except the target atoms come from :meth:`_multistep_target`."""
@@ -141,3 +135,54 @@ class TQCMultiStep(SoftActorMixin, TQC):
         if len(ent_coef_losses) > 0:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_trace_stats()
+
+    @th.no_grad()
+    def _multistep_target(self, data: SequenceSamples, ent_coef: th.Tensor) -> TraceResult:
+        """
+        sb3-contrib's TQC target atoms, ``r + gamma (1 - done) (atoms(s', a~) - alpha log pi(a~ | s'))`` with
+        ``a~ ~ pi(. | s')`` of the current actor and ``atoms`` the target critics' quantiles pooled, sorted and
+        truncated, for every value the operator reads (docs/operators.md, section 2): the atoms of ``V(s_{i+1})`` at the
+        bootstrap rows and of ``Qbar(s_j, a_j)`` at the steps the traces reach, and ``log pi(a_j | s_j)`` for the traces.
+
+        :param data: ``[B, K]`` segments from the buffer
+        :param ent_coef: ``alpha``
+        :return: the operator's result; ``targets`` is ``[B, N]``, ``N`` = :attr:`n_target_atoms`
+        """
+        op = self.trace_operator
+        rows = SegmentRows(data.mask > 0, data.steps)  # the valid rows: one per stored step with chunks
+        self._target_steps += rows.valid.numel()
+        # The target policy pi at s_1 .. s_{L-1} (operators that read it): the current actor's log pi(a_j | s_j)
+        policy, log_pi = None, None
+        if op.reads_target_policy:
+            mean, log_std, _ = self.actor.get_action_dist_params(rows.valid_rows.take(data.next_observations))
+            policy = self.actor.action_dist.proba_distribution(mean, log_std)
+            log_pi = rows.to_steps(policy.log_prob(rows.successors(data.actions)))
+        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
+        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)
+        next_observations = bootstrap.take(data.next_observations)
+        # Select action according to policy: a~ at s_{i+1} of the bootstrap rows (from pi's distribution when it was
+        # evaluated: one draw per valid row, kept at the bootstrap rows; with gSDE, from its latent features)
+        if policy is None:
+            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(next_observations)
+            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
+        else:
+            keep = rows.position(bootstrap.index)
+            all_actions = policy.sample()
+            next_actions = all_actions[keep]
+            next_log_prob = policy.log_prob(all_actions, policy.gaussian_actions)[keep]
+        # Compute and cut quantiles at the next state, with the atoms of Qbar(s_j, a_j) at the steps in the same pass
+        observations, actions = next_observations, next_actions
+        steps = None if plan.q_index is None else rows.select(plan.q_index)
+        if steps is not None:  # (th.cat also joins DictObs, key by key)
+            observations = th.cat([observations, steps.take(data.observations)])
+            actions = th.cat([actions, steps.take(data.actions)])
+        quantiles = self.critic_target(observations, actions)  # [n, n_critics, n_quantiles]
+        # Sort and drop top k quantiles to control overestimation
+        atoms, _ = th.sort(quantiles.reshape(quantiles.shape[0], -1))
+        atoms = atoms[:, : self.n_target_atoms]  # [n, N]
+        # add entropy term (the same number off every atom)
+        next_atoms = atoms[: next_actions.shape[0]] - ent_coef * next_log_prob.reshape(-1, 1)
+        q_taken = None if steps is None else steps.back(atoms[next_actions.shape[0] :])
+        # the operator's returns, atom by atom: r + gamma (1 - done) V on one-step segments, its recursion on longer ones
+        return plan.complete(data, bootstrap.back(next_atoms), q_taken)

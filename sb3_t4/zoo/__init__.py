@@ -3,18 +3,19 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
 
 :func:`register` adds to RL Zoo, in place (the zoo's scripts read these objects when they run):
 
-- ``rl_zoo3.utils.ALGOS``: :data:`ZOO_ALGOS`, generated from the backbones and the registered operators
-  (:mod:`sb3_t4.zoo.algorithms`): ``sac_t4``, ``td3_t4``, ``dqn_t4``, ``qrdqn_t4``, ``tqc_t4`` (the backbone
-  classes, whose ``operator`` stays settable) and, per other operator, a class with the operator fixed: ``sac_nstep``,
-  ``sac_pql``, ``sac_retrace``, ``td3_pql``, ``dqn_retrace``, ``tqc_retrace``, ... (one-step is the zoo's own
-  algorithm);
-- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``: the zoo's SAC/TD3/DQN/QR-DQN/TQC sampler, unchanged,
-  plus ``cap_length``, ``lambda_`` (operators whose ``uses_lambda``) and ``disagreement`` (T4)
-  (:mod:`sb3_t4.zoo.samplers`);
-- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER``: the zoo's off-policy converter, so that
-  ``--trial-id`` re-runs a trial (the trace parameters are stored under their own names);
-- the zoo's own ``sac``, ``td3`` and ``tqc`` samplers and converters, unchanged except in the trace-only search space
-  (``SB3_T4_SEARCH_SPACE=trace``), where they tune SB3's ``n_steps`` alone (:mod:`sb3_t4.zoo.samplers`);
+- ``rl_zoo3.utils.ALGOS``: :data:`ZOO_ALGOS`, generated from the backbone registry
+  (:data:`sb3_t4.algorithms.backbones.BACKBONES`) and the registered operators (:mod:`sb3_t4.zoo.algorithms`):
+  ``sac_t4``, ``td3_t4``, ``tqc_t4``, ``dqn_t4``, ``qrdqn_t4`` (the backbone classes, whose ``operator`` stays
+  settable) and, per other operator, a class with the operator fixed: ``sac_nstep``, ``sac_pql``, ``sac_retrace``,
+  ``td3_pql``, ``dqn_retrace``, ``tqc_retrace``, ... (one-step is the zoo's own algorithm);
+- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER``: the sampler of the backbone's zoo algorithm, unchanged, plus
+  ``cap_length``, ``lambda_`` (operators whose ``uses_lambda``) and ``disagreement`` (T4) (:mod:`sb3_t4.zoo.samplers`);
+- ``rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER``: the backbone's converter, so that ``--trial-id`` re-runs a trial
+  (the trace parameters are stored under their own names);
+- the samplers and converters of the zoo's own algorithms of the backbones (``sac``, ``td3``, ...), unchanged except
+  in the trace-only search space (``SB3_T4_SEARCH_SPACE=trace``), where those of the backbones with an ``n_steps``
+  baseline (``sac``, ``td3``, ``tqc``) tune SB3's ``n_steps`` alone (:mod:`sb3_t4.zoo.samplers`); a backbone whose
+  zoo algorithm has no sampler in RL Zoo gets the one its registry row names;
 - every sampler above tags its trial with its worker and keeps a heartbeat on it while it runs, so that a tuning
   driver can tell the trials of dead workers (:mod:`sb3_t4.zoo.trials`);
 - ``rl_zoo3.exp_manager.ExperimentManager``: without ``-conf``, these algorithms read the YAML
@@ -23,8 +24,8 @@ RL Zoo glue: sb3_t4's algorithms as first-class `rl_zoo3 <https://github.com/DLR
   passed on to the constructor;
 - ``rl_zoo3.utils.get_model_path``: ``enjoy``, ``record_video`` and ``push_to_hub`` load these algorithms with
   ``buffer_size=1``, as they do the zoo's own off-policy ones (:mod:`sb3_t4.zoo.inference`);
-- ``rl_zoo3.callbacks.ParallelTrainCallback``: trains a copy of sb3_t4's own class (SAC, TD3 and TQC backbones) and
-  refuses DQN/QR-DQN at start (:mod:`sb3_t4.zoo.parallel`).
+- ``rl_zoo3.callbacks.ParallelTrainCallback``: trains a copy of sb3_t4's own class (the backbones whose target networks,
+  if any, are updated in ``train``) and refuses the others (DQN, QR-DQN) at start (:mod:`sb3_t4.zoo.parallel`).
 
 :func:`register` is idempotent. It runs by itself when ``rl_zoo3`` is imported (the import hook
 ``sb3_t4_zoo_hook``, installed with the package; ``SB3_T4_NO_ZOO_HOOK=1`` switches it off); the
@@ -36,6 +37,7 @@ at once. This module imports neither rl_zoo3 nor optuna until :func:`register` i
 from __future__ import annotations
 
 import functools
+import importlib
 import inspect
 from typing import Any
 
@@ -146,11 +148,14 @@ def register() -> None:
         utils.ALGOS[algo] = zoo_algo.cls
         hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = with_heartbeat(named(sample_params, algo, "sample"))
         hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = named(convert_params, algo, "convert")
-    for algo in BACKBONES:  # the zoo's own one-step algorithms
-        if algo not in hyperparams_opt.HYPERPARAMS_SAMPLER:
+    for algo, row in BACKBONES.items():  # the zoo's own one-step algorithms
+        sampler = _ZOO_OWN.get(("sampler", algo), hyperparams_opt.HYPERPARAMS_SAMPLER.get(algo))
+        converter = _ZOO_OWN.get(("converter", algo), hyperparams_opt.HYPERPARAMS_CONVERTER.get(algo))
+        if sampler is None and row.zoo_sampler is not None:  # RL Zoo has none: the one the registry row names
+            sampler, converter = _load(row.zoo_sampler), _load(row.zoo_converter or row.zoo_sampler)
+        if sampler is None or converter is None:
             continue
-        sampler = _ZOO_OWN.setdefault(("sampler", algo), hyperparams_opt.HYPERPARAMS_SAMPLER[algo])
-        converter = _ZOO_OWN.setdefault(("converter", algo), hyperparams_opt.HYPERPARAMS_CONVERTER[algo])
+        _ZOO_OWN[("sampler", algo)], _ZOO_OWN[("converter", algo)] = sampler, converter
         if algo in N_STEPS_BACKBONES:
             sampler, converter = n_steps_sampler(sampler), n_steps_converter(converter)
         hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = with_heartbeat(sampler)
@@ -160,6 +165,12 @@ def register() -> None:
     patch_parallel_train_callback(callbacks.ParallelTrainCallback)
     envs.register_envs()  # the DeepMind Control ids (dmc-<domain>-<task>-v0; dm_control is imported only by make)
     operators.OPERATORS.subscribe(_register_again)
+
+
+def _load(path: str) -> Any:
+    """The object at ``"module:name"``."""
+    module, name = path.split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def _register_again(name: str) -> None:

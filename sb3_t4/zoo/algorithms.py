@@ -1,13 +1,14 @@
 """
-The RL Zoo algorithms of sb3_t4, generated from the backbones and the registered operators.
+The RL Zoo algorithms of sb3_t4, generated from the backbone registry and the registered operators.
 
-For every backbone (``sac``, ``td3``, ``dqn``, ``qrdqn``, ``tqc``) and every registered operator ``op``:
+For every backbone of :data:`~sb3_t4.algorithms.backbones.BACKBONES` (``sac``, ``td3``, ``tqc``, ``dqn``, ``qrdqn``)
+and every registered operator ``op``:
 
 - ``<backbone>_t4``: the backbone's multi-step class itself (:class:`~sb3_t4.SACMultiStep`, ...), whose
   ``operator`` stays settable (default ``"t4"``);
-- ``<backbone>_<op>`` for every other operator but ``one_step`` (the zoo's own ``sac``, ``td3``, ``dqn``,
-  ``qrdqn`` and ``tqc`` are the one-step baselines): a subclass with ``operator`` fixed to ``op`` (``SACPengQLambda``,
-  ``TD3Retrace``, ...), named ``<Backbone><OperatorClass>``.
+- ``<backbone>_<op>`` for every other operator but ``one_step`` (the zoo's own algorithm of each backbone, ``sac``,
+  ``td3``, ..., is the one-step baseline): a subclass with ``operator`` fixed to ``op`` (``SACPengQLambda``,
+  ``TD3Retrace``, ...), named ``<label><OperatorClass>`` after the backbone's ``label``.
 
 An operator registered later (:func:`sb3_t4.operators.register_operator`) gets its zoo algorithms, YAML
 (derived from ``<backbone>_t4.yml``), sampler and converter with no other edit.
@@ -24,7 +25,7 @@ from typing import Any, NamedTuple
 
 import yaml
 
-from sb3_t4.algorithms import DQNMultiStep, SACMultiStep, TD3MultiStep
+from sb3_t4.algorithms.backbones import BACKBONES, Backbone
 from sb3_t4.algorithms.base import MultiStepMixin
 from sb3_t4.operators import OPERATORS, TraceOperator, operator_class, operator_order
 from sb3_t4.registry import RegistryView
@@ -40,34 +41,6 @@ __all__ = [
     "zoo_algos",
 ]
 
-
-class Backbone(NamedTuple):
-    """A multi-step backbone: its zoo name (also the zoo's own one-step algorithm) and class name prefix."""
-
-    name: str
-    prefix: str
-
-
-def _qrdqn() -> type[MultiStepMixin]:
-    from sb3_t4.algorithms.qrdqn import QRDQNMultiStep  # sb3-contrib: a dependency of rl-zoo3
-
-    return QRDQNMultiStep
-
-
-def _tqc() -> type[MultiStepMixin]:
-    from sb3_t4.algorithms.tqc import TQCMultiStep  # sb3-contrib: a dependency of rl-zoo3
-
-    return TQCMultiStep
-
-
-#: Backbone name -> (class name prefix, a function returning its multi-step class).
-BACKBONES: dict[str, tuple[Backbone, Any]] = {
-    "sac": (Backbone("sac", "SAC"), lambda: SACMultiStep),
-    "td3": (Backbone("td3", "TD3"), lambda: TD3MultiStep),
-    "dqn": (Backbone("dqn", "DQN"), lambda: DQNMultiStep),
-    "qrdqn": (Backbone("qrdqn", "QRDQN"), _qrdqn),
-    "tqc": (Backbone("tqc", "TQC"), _tqc),
-}
 
 #: The operator of the ``<backbone>_t4`` zoo algorithms (the backbone class itself, operator settable).
 MAIN_OPERATOR = "t4"
@@ -92,9 +65,9 @@ def _check_fixed(algo: str, fixed: str, operator: str | TraceOperator) -> str | 
 
 @functools.cache
 def _fixed_class(backbone: str, operator: str, operator_cls: type[TraceOperator]) -> type[MultiStepMixin]:
-    base = BACKBONES[backbone][1]()
+    base = BACKBONES[backbone].load()
     algo = f"{backbone}_{operator}"
-    name = f"{BACKBONES[backbone][0].prefix}{operator_cls.__name__}"
+    name = f"{BACKBONES[backbone].label}{operator_cls.__name__}"
 
     def __init__(self: Any, *args: Any, operator: str | TraceOperator = operator, **kwargs: Any) -> None:
         base.__init__(self, *args, operator=_check_fixed(algo, self._fixed_operator, operator), **kwargs)
@@ -124,8 +97,8 @@ def fixed_operator_class(backbone: str, operator: str) -> type[MultiStepMixin]:
 def zoo_algos() -> dict[str, ZooAlgo]:
     """RL Zoo name -> algorithm, for the operators registered now (backbone-major, operators in report order)."""
     table: dict[str, ZooAlgo] = {}
-    for backbone, (_, factory) in BACKBONES.items():
-        table[f"{backbone}_{MAIN_OPERATOR}"] = ZooAlgo(factory(), backbone, MAIN_OPERATOR)
+    for backbone, row in BACKBONES.items():
+        table[f"{backbone}_{MAIN_OPERATOR}"] = ZooAlgo(row.load(), backbone, MAIN_OPERATOR)
         for operator in operator_order():
             if operator not in ("one_step", MAIN_OPERATOR):
                 table[f"{backbone}_{operator}"] = ZooAlgo(fixed_operator_class(backbone, operator), backbone, operator)

@@ -12,11 +12,11 @@ then ends normally without a single gradient step), and the zoo refuses every ot
   ``train/trace_length`` (and the rest) to the model's logger; the copy also normalises its samples with the model's
   ``VecNormalize``, if any, and is saved (the zoo saves the copy) with the model's step counter, last observation and
   action noise;
-- accept the SAC, TD3 and TQC backbones (their target networks and delayed updates live in ``train``, which runs on
-  the copy);
+- accept the backbones whose registry row says ``parallel_training`` (SAC, TD3, TQC: their target networks and delayed
+  updates live in ``train``, which runs on the copy);
 - end cleanly when the run stops before ``learning_starts`` (the zoo's callback then fails on the thread it never
   started);
-- refuse DQN and QR-DQN at the start of ``learn`` with a ``ValueError``: their target network is updated in
+- refuse the others (DQN, QR-DQN) at the start of ``learn`` with a ``ValueError``: their target network is updated in
   ``_on_step`` of the collecting model, whose weights the callback overwrites with the copy's, so the copy's target
   network would never move.
 
@@ -30,6 +30,7 @@ import io
 from copy import deepcopy
 from typing import Any
 
+from sb3_t4.algorithms.backbones import BACKBONES, backbone_of
 from sb3_t4.algorithms.base import MultiStepMixin
 
 __all__ = ["check_parallel_training", "patch_parallel_train_callback"]
@@ -51,15 +52,14 @@ _COLLECTION_STATE = (
 
 
 def check_parallel_training(model: MultiStepMixin) -> None:
-    """Raise a ``ValueError`` unless ``model`` can train in the callback's thread (SAC, TD3 and TQC backbones)."""
-    from sb3_contrib import TQC  # a dependency of rl-zoo3, whose callback this is
-    from stable_baselines3 import SAC, TD3
-
-    if not isinstance(model, (SAC, TD3, TQC)):
+    """Raise a ``ValueError`` unless ``model`` can train in the callback's thread (its row's ``parallel_training``)."""
+    row = backbone_of(type(model))
+    if row is None or not row.parallel_training:
+        supported = ", ".join(row.label for row in BACKBONES.values() if row.parallel_training)
         raise ValueError(
             f"ParallelTrainCallback does not support {type(model).__name__}: its target network is updated in "
             "_on_step of the collecting model, which the callback overwrites with the weights of the copy it trains, "
-            "so the target network would never be updated; remove the callback (it supports the SAC, TD3 and TQC "
+            f"so the target network would never be updated; remove the callback (it supports the {supported} "
             "backbones)"
         )
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import yaml
 
+from sb3_t4.algorithms.backbones import BACKBONES
 from sb3_t4.operators import operator_class
 from sb3_t4.zoo.algorithms import ZOO_ALGOS, hyperparams_path
 
@@ -56,8 +57,9 @@ TRACE_CAP_LENGTH_RANGE = (1, 20)
 #: SB3's ``n_steps`` (its ``NStepReplayBuffer``) in the trace-only search space of the zoo's own algorithms: the same
 #: range as ``cap_length``, so that the uncorrected baseline and the operators reach the same horizons.
 N_STEPS_RANGE = TRACE_CAP_LENGTH_RANGE
-#: The zoo's own algorithms whose SB3 class takes ``n_steps`` and which the trace-only space tunes by it.
-N_STEPS_BACKBONES = ("sac", "td3", "tqc")
+#: The zoo's own algorithms which the trace-only space tunes by SB3's ``n_steps`` (the registry rows with
+#: ``n_steps_baseline``: ``sac``, ``td3``, ``tqc``).
+N_STEPS_BACKBONES = tuple(name for name, row in BACKBONES.items() if row.n_steps_baseline)
 
 
 def search_space() -> str:
