@@ -10,11 +10,14 @@ Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import tarfile
+import threading
 import time
 from pathlib import Path
 
@@ -561,6 +564,27 @@ def test_walker_preset_is_the_packaged_walker2d_at_100k_steps():
     assert presets.estimate_cost(walker)["runs"] == 40
 
 
+def test_walker_td3_preset_is_the_walker_protocol_on_the_td3_backbone():
+    walker, td3 = presets.get_preset("walker"), presets.get_preset("walker-td3")
+    assert td3.envs == walker.envs and td3.seeds == walker.seeds and td3.n_runs == 25
+    assert [v.name for v in td3.variants] == ["td3", "td3_n5", "td3_pql", "td3_retrace", "td3_t4"]
+    assert td3.t4 == ("td3_t4",) and set(td3.baselines) == {"td3", "td3_n5", "td3_pql", "td3_retrace"}
+    commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(td3) if spec.seed == 0}
+    assert {name: command[command.index("--algo") + 1] for name, command in commands.items()} == {
+        "td3": "td3",
+        "td3_n5": "td3",
+        "td3_pql": "td3_pql",
+        "td3_retrace": "td3_retrace",
+        "td3_t4": "td3_t4",
+    }
+    assert "n_steps:5" in commands["td3_n5"] and "-conf" in commands["td3"]
+    assert "operator_kwargs:dict(disagreement='paper')" in commands["td3_t4"]
+    # the one-step baseline shares every backbone hyperparameter with the multi-step variants, exploration noise included
+    config = baseline_config("td3", "Walker2d-v5")["Walker2d-v5"]
+    assert config["noise_type"] == "normal" and config["noise_std"] == 0.1 and config["policy_delay"] == 2
+    assert config["target_policy_noise"] == 0.2 and config["target_noise_clip"] == 0.5 and "cap_length" not in config
+
+
 def test_hopper_chunks_preset_pairs_each_chunked_t4_with_its_independent_twin():
     chunks = presets.get_preset("hopper-chunks")
     (budget,) = chunks.envs
@@ -1085,3 +1109,577 @@ def test_load_runs_warns_about_each_run_it_leaves_out(tmp_path):
     with pytest.warns(UserWarning, match=f"{folder / DONE} lists segments that cannot be read \\(KeyError: 'start'\\)"):
         (run,) = analysis.load_runs(tmp_path)
     assert run.seed == 0
+
+
+# ---------------------------------------------------------------------------------- one driver per preset folder
+
+#: One tiny sac_t4 run through the command line (a few seconds of training); the log dir is the test's ``logs``.
+ONE_RUN = [
+    "run",
+    "--preset",
+    "quick",
+    "--variants",
+    "sac_t4",
+    "--envs",
+    "Pendulum-v1",
+    "--seeds",
+    "0",
+    "--steps",
+    "400",
+    "--eval-freq",
+    "200",
+    "--eval-episodes",
+    "1",
+    "--log-dir",
+    "logs",
+    "--progress-interval",
+    "1",
+    "--params",
+    "policy_kwargs:dict(net_arch=[16])",
+    "learning_starts:100",
+]
+ONE_FOLDER = Path("logs") / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
+
+
+def start_driver(args: list[str], cwd: Path) -> subprocess.Popen:
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    pipe = subprocess.PIPE
+    return subprocess.Popen(command, cwd=cwd, env=single_thread_env(), stdout=pipe, stderr=pipe, text=True)
+
+
+def zoo_child(parent: int) -> int | None:
+    """The pid of the live zoo process that ``parent`` started, once its run trains (its Monitor file exists)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            arguments = (entry / "cmdline").read_bytes().split(b"\0")
+            cwd = Path(os.readlink(entry / "cwd"))
+        except OSError:
+            continue
+        if int(fields[1]) == parent and fields[0] != "Z" and b"rl_zoo3.train" in arguments:
+            if list(cwd.glob("zoo/*/*_1/0.monitor.csv")):
+                return int(entry.name)
+    return None
+
+
+def poll_until(condition, what: str, timeout: float = 240.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def running(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_second_driver_on_a_running_grid_refuses_in_one_line_and_the_first_finishes(tmp_path):
+    """
+    The issue's case: a second ``run`` on the log dir of a running one. The second stops at once with one line naming
+    the first (host, pid, since when) and what to do, exit status 2, having changed nothing; the first finishes its run
+    with exit status 0. The first's zoo process is held (SIGSTOP) while the second runs, so that it cannot end first.
+    """
+    import platform
+
+    from sb3_t4.experiments.grid import DRIVER_LOCK
+
+    first = start_driver(ONE_RUN, tmp_path)
+    try:
+        zoo = poll_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train")
+        folder = tmp_path / ONE_FOLDER
+        before = {path: path.stat().st_mtime_ns for path in folder.rglob("*") if path.is_file()}
+        os.kill(zoo, signal.SIGSTOP)
+        try:
+            second = subprocess.run(
+                [sys.executable, "-m", "sb3_t4.experiments", *ONE_RUN],
+                cwd=tmp_path,
+                env=single_thread_env(),
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            after = {path: path.stat().st_mtime_ns for path in folder.rglob("*") if path.is_file()}
+        finally:
+            os.kill(zoo, signal.SIGCONT)
+        error = second.stderr.strip()
+        assert second.returncode == 2, second.stdout + second.stderr
+        assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+        holder = f"(host {platform.node()}, pid {first.pid}, since "
+        assert f"{Path('logs') / 'quick'} is in use by another driver {holder}" in error
+        assert "then run this command again (finished runs are kept), or use another --log-dir" in error
+        assert second.stdout == ""  # refused before it planned anything
+        assert after == before  # the first's run folder untouched
+        assert running(zoo)
+        output, errors = first.communicate(timeout=240)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert first.returncode == 0, output + errors
+    assert "runs 1/1 done (0 running, 0 failed)" in output
+    assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1
+    assert not (tmp_path / "logs" / "quick" / DRIVER_LOCK).exists()  # released at the end
+
+
+def test_a_driver_killed_with_sigkill_leaves_its_lock_to_the_next_one(tmp_path):
+    """A driver killed with SIGKILL mid-run: its zoo process dies with it (no run goes on writing into the folder), its
+    lock stays behind, and the next driver on this host takes it over at once, says so, and runs the grid to the end."""
+    from sb3_t4.experiments.grid import DRIVER_LOCK
+    from sb3_t4.experiments.locks import read_holder
+
+    first = start_driver(ONE_RUN, tmp_path)
+    try:
+        zoo = poll_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train")
+    finally:
+        first.kill()
+        first.communicate(timeout=30)
+    lock = tmp_path / "logs" / "quick" / DRIVER_LOCK
+    assert read_holder(lock).pid == first.pid  # left behind
+    poll_until(lambda: not running(zoo), "the killed driver's zoo process to die with it", timeout=30)
+    folder = tmp_path / ONE_FOLDER
+    assert not (folder / DONE).exists()
+
+    second = subprocess.run(
+        [sys.executable, "-m", "sb3_t4.experiments", *ONE_RUN],
+        cwd=tmp_path,
+        env=single_thread_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "took over the lock of a driver that is gone (host " in second.stdout
+    assert f", pid {first.pid}, since " in second.stdout
+    assert "1 runs, 0 finished before (skipped), 1 to run" in second.stdout and "runs 1/1 done" in second.stdout
+    assert (folder / DONE).is_file() and (folder / "train.log").read_text().count("$ ") == 1  # restarted cleanly
+    assert not lock.exists()
+
+
+def write_holder(path: Path, **fields) -> None:
+    """A lock file as another process would have left it: this process's identity with ``fields`` changed."""
+    from sb3_t4.experiments.locks import FolderLock
+
+    path.unlink(missing_ok=True)
+    with FolderLock(path) as mine:
+        content = json.loads(path.read_text())
+        assert mine.held
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**content, "token": "theirs", **fields}))
+
+
+def test_a_lock_is_refused_while_its_holder_lives_and_taken_over_once_it_is_gone(tmp_path):
+    """
+    Who holds a lock, by the rules of :mod:`sb3_t4.experiments.locks`: on this host, a live process (not a zombie, not
+    a reused pid); on another host, a heartbeat younger than ``stale_s``. A refusal names the holder; a lock of a dead
+    holder is taken over; a damaged lock file is left alone until it is old.
+    """
+    from sb3_t4.experiments.locks import FolderLock, LockHeld, read_holder
+
+    path = tmp_path / "logs" / "quick" / ".driver.lock"
+    held = FolderLock(path, what="driver", refused="wait", heartbeat_s=0.1).acquire()
+    beat = read_holder(path).heartbeat
+    with pytest.raises(LockHeld, match=rf"{path.parent} is in use by another driver \(host .+, pid {os.getpid()}, since "):
+        FolderLock(path, what="driver").acquire()
+    poll_until(lambda: read_holder(path).heartbeat > beat, "a heartbeat", timeout=10)
+    path.write_text(path.read_text().replace(held.holder.token, "another"))  # another process replaced it
+    poll_until(lambda: held.lost, "the holder to see that it lost its lock", timeout=10)
+    held.release()
+    assert path.read_text().count("another") == 1  # not its lock any more: left as it is
+    path.unlink()
+    FolderLock(path).acquire().release()
+    assert path.parent.is_dir()  # not created by that lock: kept
+    shutil.rmtree(tmp_path / "logs")
+    FolderLock(path).acquire().release()
+    assert not (tmp_path / "logs").exists()  # the folders a lock created, removed once empty
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    sleeper = subprocess.Popen(["sleep", "30"])
+    try:
+        cases = {
+            "ended": ({"pid": ended.pid}, True),
+            "reused pid": ({"pid": sleeper.pid}, True),  # alive, but not the process that took the lock
+            "alive": ({"pid": sleeper.pid, "process_start": None}, False),
+            "another host, beating": ({"host": "elsewhere", "heartbeat": time.time() - 10}, False),
+            "another host, silent": ({"host": "elsewhere", "heartbeat": time.time() - 400}, True),
+            "another boot, silent": ({"boot": "another", "heartbeat": time.time() - 400}, True),
+        }
+        for name, (fields, taken) in cases.items():
+            write_holder(path, **fields)
+            lock = FolderLock(path, stale_s=300)
+            if taken:
+                lock.acquire()
+                assert lock.took_over is not None and lock.took_over.token == "theirs", name
+                assert read_holder(path).token == lock.holder.token, name
+                lock.release()
+            else:
+                with pytest.raises(LockHeld) as refused:
+                    lock.acquire()
+                assert refused.value.holder.token == "theirs" and read_holder(path).token == "theirs", name
+                if "host" in fields:
+                    assert re.search(r"last heartbeat 1\d s ago\)", str(refused.value)), refused.value
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    poll_until(lambda: not running(zombie.pid), "the child to end", timeout=10)  # ended, not reaped: a zombie
+    write_holder(path, pid=zombie.pid, process_start=None)
+    with FolderLock(path) as lock:
+        assert lock.took_over.pid == zombie.pid
+    zombie.wait()
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("{not json")
+    with pytest.raises(LockHeld, match="is not a lock file this version reads: remove it if no process works in"):
+        FolderLock(path).acquire()
+    assert path.read_text() == "{not json"
+    old = time.time() - 400
+    os.utime(path, (old, old))
+    FolderLock(path).acquire().release()
+
+    # a waiting acquire gets the lock once its holder releases it
+    first = FolderLock(path).acquire()
+    threading.Timer(0.5, first.release).start()
+    second = FolderLock(path).acquire(wait_s=20, poll_s=0.1)
+    assert second.held and second.took_over is None
+    second.release()
+
+
+def test_a_finished_run_is_never_deleted_whatever_was_planned(tmp_path):
+    """
+    The deletion guard, independent of the locks: a run folder that holds ``done.json`` when it would be deleted is
+    kept, as it is, by every path that deletes (``prepare_folder``, the local backend, the Ray driver laying out a
+    worker's folder); the run counts as finished.
+    """
+    from sb3_t4.experiments.backends.core import KEPT
+    from sb3_t4.experiments.backends.local import LocalBackend
+    from sb3_t4.experiments.backends.ray_cluster import _pack, _unpack
+    from sb3_t4.experiments.runner import FinishedRunError, prepare_folder, remove_run_folder
+
+    (spec,) = plan(presets.get_preset("quick").select(variants=["sac_t4"], envs=["Pendulum-v1"], seeds=[0]))
+    folder = spec.folder(tmp_path)
+
+    def finished() -> dict[str, bytes]:
+        shutil.rmtree(folder, ignore_errors=True)
+        (folder / "checkpoint" / "step_200").mkdir(parents=True)
+        (folder / "checkpoint" / "step_200" / "model.zip").write_text("a model")
+        (folder / "checkpoint" / "latest.json").write_text(json.dumps({"steps": 200, "model": "step_200/model.zip"}))
+        (folder / "spec.json").write_text(json.dumps(spec.record()))
+        (folder / DONE).write_text(json.dumps(spec.record()))
+        return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+    content = finished()
+    for remove in (lambda: remove_run_folder(folder), lambda: prepare_folder(spec, folder)):
+        with pytest.raises(FinishedRunError, match=f"{folder} holds done.json: a finished run is never deleted"):
+            remove()
+        assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == content
+        assert not folder.with_name(folder.name + ".removing").exists()
+
+    backend = LocalBackend(1)  # planned as unfinished, finished by the time its turn comes
+    backend.open(tmp_path, {}, print)
+    backend.submit([spec])
+    (outcome,) = backend.poll()
+    assert outcome.ok and outcome.status == KEPT and not backend.jobs
+    assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == content
+
+    worker = tmp_path / "worker"
+    (worker / "zoo").mkdir(parents=True)
+    (worker / "train.log").write_text("another attempt")
+    with pytest.raises(FinishedRunError):
+        _unpack(_pack(worker), folder)
+    assert {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()} == content
+    assert not list(folder.parent.glob("*.incoming"))
+
+    (folder / DONE).unlink()  # an unfinished leftover: removed
+    _unpack(_pack(worker), folder)
+    assert (folder / "train.log").read_text() == "another attempt" and not (folder / "checkpoint").exists()
+
+
+# ---------------------------------------------------------------------------------- a full device
+
+ENOSPC_HOOK = Path(__file__).resolve().parent / "enospc"  # sitecustomize: SB3_T4_TEST_ENOSPC=PATTERN fails those writes
+#: What a stopped one-run grid keeps when its run has no checkpoint.
+ZERO_KEPT = (
+    "kept 0 finished runs and the last complete checkpoint of 0 unfinished runs (1 other unfinished run without one starts "
+    "again from step 0); "
+)
+FULL_LINE = r"the device holding (?P<path>\S+) is full \((?P<free>[0-9.]+ [KMGT]?B) free\)"
+
+
+def full_env(pattern: str) -> dict[str, str]:
+    """The environment of a driver whose zoo processes find the device full at the files matching ``pattern``."""
+    root = str(Path(__file__).resolve().parents[1])
+    return single_thread_env(PYTHONPATH=f"{ENOSPC_HOOK}{os.pathsep}{root}", SB3_T4_TEST_ENOSPC=pattern)
+
+
+def run_command(args: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def one_error_line(result: subprocess.CompletedProcess | str) -> str:
+    error = (result if isinstance(result, str) else result.stderr).strip()
+    assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+    return error
+
+
+def test_a_checkpoint_that_fills_the_device_stops_the_grid_and_the_same_command_goes_on(tmp_path):
+    """
+    Two runs, one at a time, checkpointed every 200 steps; the device is full when sac_t4 writes the replay buffer of
+    its checkpoint at step 400 (in its zoo process). That checkpoint never replaces the one of step 200 (its partial
+    files are gone), the zoo process says so in one line and exits 75, and the driver stops with one line (which
+    device, how much is free, what was kept: the finished sac run, sac_t4's checkpoint) and exit status 75. With room
+    again, the same command skips the finished run and goes on with sac_t4 from step 200.
+    """
+    from sb3_t4.experiments.checkpoints import read_checkpoint
+
+    args = [*ONE_RUN, "--checkpoint-freq", "200"]
+    args[args.index("400")] = "600"
+    args[args.index("--variants") + 1 : args.index("--envs")] = ["sac", "sac_t4"]
+    folder = tmp_path / ONE_FOLDER
+    done_run = tmp_path / "logs" / "quick" / "sac" / "Pendulum-v1" / "seed_0"
+    stopped = run_command(args, tmp_path, full_env(f"*{ONE_FOLDER}/checkpoint/step_400.tmp/replay_buffer.pkl"))
+    assert stopped.returncode == 75, stopped.stdout + stopped.stderr
+    error = one_error_line(stopped)
+    match = re.search(FULL_LINE, error)
+    assert match and match["path"].endswith(str(ONE_FOLDER)), error
+    assert error.endswith(
+        ": stopped the workers; kept 1 finished run and the last complete checkpoint of 1 unfinished run; "
+        "the same command goes on once there is room"
+    ), error
+    assert re.search(rf"sac_t4 Pendulum-v1 seed 0: FAILED \({FULL_LINE}, see .+train.log\)", stopped.stdout)
+    assert (done_run / DONE).is_file() and not (folder / DONE).exists()
+    assert sorted(p.name for p in (folder / "checkpoint").iterdir()) == ["latest.json", "step_200"]
+    assert read_checkpoint(folder)["steps"] == 200
+    log = (folder / "train.log").read_text()
+    assert re.search(rf"the checkpoint of step 400 not written: {FULL_LINE}; the checkpoint of step 200 is kept\n", log)
+    assert "Traceback" not in log
+
+    again = run_command(args, tmp_path, single_thread_env())
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "2 runs, 1 finished before (skipped), 1 to run" in again.stdout and "runs 1/1 done" in again.stdout
+    assert "# resumed from the checkpoint at step 200" in (folder / "train.log").read_text()
+    record = json.loads((folder / DONE).read_text())
+    assert [(s["zoo"], s["start"]) for s in record["segments"]] == [("Pendulum-v1_1", 0), ("Pendulum-v1_2", 200)]
+
+
+def test_a_zoo_file_that_fills_the_device_stops_the_grid_in_one_line(tmp_path):
+    """The zoo's own write fails (its evaluations.npz): its traceback in train.log tells the driver that the device is
+    full, and the driver stops with the same one line and exit status 75 instead of reporting a failed run."""
+    stopped = run_command(ONE_RUN, tmp_path, full_env(f"*{ONE_FOLDER}/zoo/*/evaluations.npz"))
+    assert stopped.returncode == 75, stopped.stdout + stopped.stderr
+    error = one_error_line(stopped)
+    assert re.search(FULL_LINE, error) and ZERO_KEPT in error, error
+    assert "No space left on device" in (tmp_path / ONE_FOLDER / "train.log").read_text()  # the zoo's own traceback
+    assert not (tmp_path / ONE_FOLDER / DONE).exists()
+
+
+@pytest.mark.parametrize("target", ["spec.json", "done.json"])
+def test_a_record_that_fills_the_device_stops_the_driver_in_one_line(tmp_path, monkeypatch, capsys, target):
+    """
+    The driver's own writes: ``spec.json`` as a run starts, ``done.json`` as it ends (the write creates the temporary
+    file, then fails). One line, exit status 75, no temporary file left, no ``done.json``; a run whose ``done.json``
+    could not be written keeps its checkpoint.
+    """
+    import builtins
+
+    from sb3_t4.experiments import checkpoints, runner
+
+    real = builtins.open
+
+    def full(path, mode="r", *args, **kwargs):
+        handle = real(path, mode, *args, **kwargs)
+        if "w" in mode and Path(path).name == f"{target}.tmp":
+            handle.close()
+            raise OSError(28, "No space left on device", str(path))
+        return handle
+
+    module = checkpoints if target == "spec.json" else runner  # write_json, write_done
+    monkeypatch.setattr(module, "open", full, raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert experiments_main([*ONE_RUN, "--checkpoint-freq", "200"]) == 75
+    error = one_error_line(capsys.readouterr().err)
+    match = re.search(FULL_LINE, error)
+    assert match and match["path"] == str(ONE_FOLDER / f"{target}.tmp"), error
+    kept = {
+        "done.json": "kept 0 finished runs and the last complete checkpoint of 1 unfinished run; ",
+        "spec.json": ZERO_KEPT,
+    }[target]
+    assert f"stopped the workers; {kept}" in error, error
+    assert not list(tmp_path.rglob("*.tmp")) and not list(tmp_path.rglob(DONE))
+    if target == "done.json":
+        assert (ONE_FOLDER / "zoo" / "sac_t4" / "Pendulum-v1_1" / "evaluations.npz").is_file()  # the zoo had finished
+    else:
+        assert not (ONE_FOLDER / "train.log").exists()  # stopped before the zoo started
+
+
+def test_a_checkpoint_written_to_a_full_device_never_replaces_the_previous_one(tmp_path, monkeypatch, capsys):
+    """
+    The checkpoint callback on its own, each write of a checkpoint failing in turn (the model, the replay buffer,
+    ``latest.json``): the previous checkpoint stays the newest, complete, and nothing of the new one is left; the
+    process exits with status 75 after one line. Any other error is raised as it is.
+    """
+    import errno
+
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_t4 import SACMultiStep
+    from sb3_t4.experiments import checkpoints
+    from sb3_t4.experiments.checkpoints import RunCheckpoints, read_checkpoint, write_json
+
+    monkeypatch.chdir(tmp_path)
+    model = SACMultiStep(
+        "MlpPolicy",
+        make_vec_env("Pendulum-v1", seed=0),
+        learning_starts=50,
+        buffer_size=500,
+        batch_size=16,
+        policy_kwargs=dict(net_arch=[8]),
+        seed=0,
+    )
+    callback = RunCheckpoints(every=100, segment="Pendulum-v1_1", started=0.0)
+    model.learn(150, callback=callback)
+    assert read_checkpoint(tmp_path)["steps"] == 100
+    listing = sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoint").rglob("*"))
+    saved = {name: (tmp_path / name).read_bytes() for name in listing if (tmp_path / name).is_file()}
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    real_write_json = checkpoints.write_json
+    for name, target, attribute in (
+        ("the model", model, "save"),
+        ("the replay buffer", model, "save_replay_buffer"),
+        ("latest.json", checkpoints, "write_json"),
+    ):
+        with monkeypatch.context() as patch:
+            patch.setattr(target, attribute, full)
+            with pytest.raises(SystemExit) as exit_:
+                callback.save(200)
+        assert exit_.value.code == 75, name
+        line = capsys.readouterr().err
+        assert re.fullmatch(
+            rf"the checkpoint of step 200 not written: {FULL_LINE}; the checkpoint of step 100 is kept\n", line
+        )
+        assert sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "checkpoint").rglob("*")) == listing, name
+        assert all((tmp_path / name).read_bytes() == content for name, content in saved.items()), name
+        assert read_checkpoint(tmp_path)["steps"] == 100
+    assert checkpoints.write_json is real_write_json
+
+    with monkeypatch.context() as patch, pytest.raises(PermissionError):
+        patch.setattr(model, "save", lambda *_: (_ for _ in ()).throw(PermissionError(errno.EACCES, "denied")))
+        callback.save(200)
+    callback.save(200)  # with room: the new one replaces the old one
+    assert read_checkpoint(tmp_path)["steps"] == 200
+    assert sorted(p.name for p in (tmp_path / "checkpoint").iterdir()) == ["latest.json", "step_200"]
+
+    path = tmp_path / "record.json"
+    write_json(path, {"a": 1})
+    with monkeypatch.context() as patch, pytest.raises(OSError, match="No space left"):
+        patch.setattr(checkpoints.json, "dump", full)
+        write_json(path, {"a": 2})
+    assert json.loads(path.read_text()) == {"a": 1} and not path.with_name("record.json.tmp").exists()
+
+
+def test_pack_unpack_and_analyze_on_a_full_device_say_so_in_one_line(tmp_path, monkeypatch, capsys):
+    """The device is full at the first file each command writes: one line naming it and how much is free, exit status
+    75; ``pack`` leaves no archive, half-written or whole."""
+    import builtins
+
+    real = builtins.open
+    fake_run(tmp_path / "logs", "a", "sac", "Hopper-v5", 0, returns_of([0.1, 0.2, 0.3, 0.4], HOPPER))
+
+    def full_under(folder: Path):
+        def opener(path, mode="r", *args, **kwargs):
+            if isinstance(path, str | os.PathLike) and any(flag in mode for flag in "wax+"):
+                if folder in Path(os.path.abspath(path)).parents:
+                    handle = real(path, mode, *args, **kwargs)
+                    handle.close()
+                    raise OSError(28, "No space left on device", str(path))
+            return real(path, mode, *args, **kwargs)
+
+        return opener
+
+    out = tmp_path / "packed"
+    out.mkdir()
+    cases = [
+        (["pack", "--log-dir", str(tmp_path / "logs"), "--out", str(out / "runs.tar.gz")], out, "no archive written"),
+        (
+            ["analyze", "--log-dir", str(tmp_path / "logs"), "--out", str(tmp_path / "report"), "--reps", "50"],
+            tmp_path / "report",
+            f"the report in {tmp_path / 'report'} is incomplete",
+        ),
+    ]
+    for argv, folder, what in cases:
+        with monkeypatch.context() as patch:
+            patch.setattr(builtins, "open", full_under(folder))
+            assert experiments_main(argv) == 75, argv
+        error = one_error_line(capsys.readouterr().err)
+        match = re.search(FULL_LINE, error)
+        assert match and folder in Path(match["path"]).parents, error
+        assert error.startswith(f"python -m sb3_t4.experiments {argv[0]}: error: ") and f": {what}; " in error, error
+        assert error.endswith("the same command works once there is room"), error
+    assert list(out.iterdir()) == []
+
+    assert experiments_main(cases[0][0]) == 0
+    capsys.readouterr()
+    moved = tmp_path / "moved"
+    with monkeypatch.context() as patch:
+        patch.setattr(builtins, "open", full_under(moved))
+        assert experiments_main(["unpack", str(out / "runs.tar.gz"), "--log-dir", str(moved)]) == 75
+    error = one_error_line(capsys.readouterr().err)
+    assert re.search(FULL_LINE, error) and "the runs unpacked before it are in place, the others were not" in error
+    assert "damaged" not in error and not list(moved.rglob("*unpacking*"))  # the full device, not the archive, named
+
+
+def test_a_remote_worker_reports_a_full_device_to_its_driver(tmp_path, monkeypatch):
+    """What a Ray task or a Slurm job runs (``execute_run``): a full device in its zoo process, or in its own first
+    write, comes back as a failed run naming the device, which the driver's outcome carries (and stops the grid on);
+    the worker's run lock is released either way."""
+    import platform
+
+    from sb3_t4.experiments import checkpoints
+    from sb3_t4.experiments.backends.core import remote_outcome
+    from sb3_t4.experiments.runner import execute_run
+
+    (spec,) = plan(
+        presets.get_preset("quick").select(
+            variants=["sac_t4"],
+            envs=["Pendulum-v1"],
+            seeds=[0],
+            steps=400,
+            eval_freq=200,
+            eval_episodes=1,
+            params=[("policy_kwargs", "dict(net_arch=[16])"), ("learning_starts", "100")],
+        )
+    )
+    folder = spec.folder(tmp_path)
+    env = full_env("*/zoo/*/evaluations.npz")
+    hook = {key: env[key] for key in ("PYTHONPATH", "SB3_T4_TEST_ENOSPC")}
+    result = execute_run(spec, folder, hook)
+    assert not result.ok and result.returncode == 1 and re.fullmatch(FULL_LINE, result.disk_full), result
+    outcome = remote_outcome(spec, result, folder)
+    assert outcome.disk_full == result.disk_full and not outcome.ok
+    assert outcome.status == f"FAILED ({result.disk_full} on {platform.node()}, see {folder / 'train.log'})"
+    assert not (folder.parent / f".{folder.name}.lock").exists()
+
+    real = open
+
+    def full(path, mode="r", *args, **kwargs):
+        if "w" in mode and Path(path).name == "spec.json.tmp":
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoints, "open", full, raising=False)
+    result = execute_run(spec, folder, {})
+    assert (result.ok, result.returncode) == (False, 75) and re.fullmatch(FULL_LINE, result.disk_full), result
+    assert result.disk_full.startswith(f"the device holding {folder / 'spec.json.tmp'} is full")
+    assert not (folder.parent / f".{folder.name}.lock").exists() and not (folder / "train.log").exists()
