@@ -1,3 +1,5 @@
+import time
+
 import torch as th
 from stable_baselines3.common.logger import Logger
 
@@ -29,3 +31,14 @@ def zoo_env(**extra: str) -> dict[str, str]:
     env = single_thread_env()
     env.pop(sb3_t4_zoo_hook.ENV_VAR, None)
     return {**env, **extra}
+
+
+def wait_until(condition, what: str, timeout: float = 120.0, interval: float = 0.1):
+    """Poll ``condition()`` every ``interval`` seconds until it is truthy (its value), failing after ``timeout``."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out waiting for {what}")

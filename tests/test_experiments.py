@@ -26,6 +26,7 @@ import pandas as pd
 import pytest
 import torch as th
 import yaml
+from conftest import wait_until
 
 from sb3_t4.experiments import analysis, presets, references
 from sb3_t4.experiments.__main__ import main as experiments_main
@@ -670,10 +671,15 @@ def test_commands_and_baseline_yaml():
 # ---------------------------------------------------------------------------------- the runner end to end
 
 
-def benchmark(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = single_thread_env()
+def run_command(args: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``python -m sb3_t4.experiments ARGS`` in ``cwd`` (one thread unless ``env`` says), its output captured."""
     command = [sys.executable, "-m", "sb3_t4.experiments", *args]
-    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(command, cwd=cwd, env=env or single_thread_env(), capture_output=True, text=True, timeout=300)
+
+
+def benchmark(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """:func:`run_command`, which must exit with 0."""
+    result = run_command(list(args), cwd)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return result
 
@@ -739,6 +745,15 @@ def test_runner_end_to_end_with_resume(tmp_path):
     assert next(run for run in runs if run.variant == "sac").operator == "one_step"
 
 
+def tiny_run(steps: int = 400, eval_freq: int = 200) -> list[str]:
+    """The arguments of one tiny sac_t4 run of ``run --preset quick`` in the log dir ``logs`` (16-unit networks)."""
+    return [
+        *("run", "--preset", "quick", "--variants", "sac_t4", "--envs", "Pendulum-v1", "--seeds", "0"),
+        *("--steps", str(steps), "--eval-freq", str(eval_freq), "--eval-episodes", "1", "--log-dir", "logs"),
+        *("--progress-interval", "1", "--params", "policy_kwargs:dict(net_arch=[16])", "learning_starts:100"),
+    ]
+
+
 def test_a_stopped_run_goes_on_from_its_last_checkpoint(tmp_path):
     """
     ``--checkpoint-freq 200``: a grid stopped (SIGTERM) after a run's checkpoint at step 200 or later goes on from that
@@ -746,32 +761,7 @@ def test_a_stopped_run_goes_on_from_its_last_checkpoint(tmp_path):
     run's evaluations are those of one run, its folder keeps no checkpoint once done, and a checkpoint of another spec
     is not resumed (its run restarts from scratch).
     """
-    tiny = [
-        "run",
-        "--preset",
-        "quick",
-        "--variants",
-        "sac_t4",
-        "--envs",
-        "Pendulum-v1",
-        "--seeds",
-        "0",
-        "--steps",
-        "600",
-        "--eval-freq",
-        "100",
-        "--eval-episodes",
-        "1",
-        "--log-dir",
-        "logs",
-        "--checkpoint-freq",
-        "200",
-        "--progress-interval",
-        "1",
-        "--params",
-        "policy_kwargs:dict(net_arch=[16])",
-        "learning_starts:100",
-    ]
+    tiny = [*tiny_run(steps=600, eval_freq=100), "--checkpoint-freq", "200"]
     from sb3_t4.experiments.checkpoints import read_checkpoint
 
     folder = tmp_path / "logs" / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
@@ -1167,30 +1157,7 @@ def test_load_runs_warns_about_each_run_it_leaves_out(tmp_path):
 # ---------------------------------------------------------------------------------- one driver per preset folder
 
 #: One tiny sac_t4 run through the command line (a few seconds of training); the log dir is the test's ``logs``.
-ONE_RUN = [
-    "run",
-    "--preset",
-    "quick",
-    "--variants",
-    "sac_t4",
-    "--envs",
-    "Pendulum-v1",
-    "--seeds",
-    "0",
-    "--steps",
-    "400",
-    "--eval-freq",
-    "200",
-    "--eval-episodes",
-    "1",
-    "--log-dir",
-    "logs",
-    "--progress-interval",
-    "1",
-    "--params",
-    "policy_kwargs:dict(net_arch=[16])",
-    "learning_starts:100",
-]
+ONE_RUN = tiny_run()
 ONE_FOLDER = Path("logs") / "quick" / "sac_t4" / "Pendulum-v1" / "seed_0"
 
 
@@ -1217,16 +1184,6 @@ def zoo_child(parent: int) -> int | None:
     return None
 
 
-def poll_until(condition, what: str, timeout: float = 240.0):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def running(pid: int) -> bool:
     try:
         return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
@@ -1246,19 +1203,12 @@ def test_a_second_driver_on_a_running_grid_refuses_in_one_line_and_the_first_fin
 
     first = start_driver(ONE_RUN, tmp_path)
     try:
-        zoo = poll_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train")
+        zoo = wait_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train", timeout=240)
         folder = tmp_path / ONE_FOLDER
         before = {path: path.stat().st_mtime_ns for path in folder.rglob("*") if path.is_file()}
         os.kill(zoo, signal.SIGSTOP)
         try:
-            second = subprocess.run(
-                [sys.executable, "-m", "sb3_t4.experiments", *ONE_RUN],
-                cwd=tmp_path,
-                env=single_thread_env(),
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
+            second = run_command(ONE_RUN, tmp_path)
             after = {path: path.stat().st_mtime_ns for path in folder.rglob("*") if path.is_file()}
         finally:
             os.kill(zoo, signal.SIGCONT)
@@ -1290,24 +1240,17 @@ def test_a_driver_killed_with_sigkill_leaves_its_lock_to_the_next_one(tmp_path):
 
     first = start_driver(ONE_RUN, tmp_path)
     try:
-        zoo = poll_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train")
+        zoo = wait_until(lambda: zoo_child(first.pid), "the first driver's zoo run to train", timeout=240)
     finally:
         first.kill()
         first.communicate(timeout=30)
     lock = tmp_path / "logs" / "quick" / DRIVER_LOCK
     assert read_holder(lock).pid == first.pid  # left behind
-    poll_until(lambda: not running(zoo), "the killed driver's zoo process to die with it", timeout=30)
+    wait_until(lambda: not running(zoo), "the killed driver's zoo process to die with it", timeout=30)
     folder = tmp_path / ONE_FOLDER
     assert not (folder / DONE).exists()
 
-    second = subprocess.run(
-        [sys.executable, "-m", "sb3_t4.experiments", *ONE_RUN],
-        cwd=tmp_path,
-        env=single_thread_env(),
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
+    second = run_command(ONE_RUN, tmp_path)
     assert second.returncode == 0, second.stdout + second.stderr
     assert "took over the lock of a driver that is gone (host " in second.stdout
     assert f", pid {first.pid}, since " in second.stdout
@@ -1341,9 +1284,9 @@ def test_a_lock_is_refused_while_its_holder_lives_and_taken_over_once_it_is_gone
     beat = read_holder(path).heartbeat
     with pytest.raises(LockHeld, match=rf"{path.parent} is in use by another driver \(host .+, pid {os.getpid()}, since "):
         FolderLock(path, what="driver").acquire()
-    poll_until(lambda: read_holder(path).heartbeat > beat, "a heartbeat", timeout=10)
+    wait_until(lambda: read_holder(path).heartbeat > beat, "a heartbeat", timeout=10)
     path.write_text(path.read_text().replace(held.holder.token, "another"))  # another process replaced it
-    poll_until(lambda: held.lost, "the holder to see that it lost its lock", timeout=10)
+    wait_until(lambda: held.lost, "the holder to see that it lost its lock", timeout=10)
     held.release()
     assert path.read_text().count("another") == 1  # not its lock any more: left as it is
     path.unlink()
@@ -1383,7 +1326,7 @@ def test_a_lock_is_refused_while_its_holder_lives_and_taken_over_once_it_is_gone
         sleeper.kill()
         sleeper.wait()
     zombie = subprocess.Popen([sys.executable, "-c", "pass"])
-    poll_until(lambda: not running(zombie.pid), "the child to end", timeout=10)  # ended, not reaped: a zombie
+    wait_until(lambda: not running(zombie.pid), "the child to end", timeout=10)  # ended, not reaped: a zombie
     write_holder(path, pid=zombie.pid, process_start=None)
     with FolderLock(path) as lock:
         assert lock.took_over.pid == zombie.pid
@@ -1471,11 +1414,6 @@ def full_env(pattern: str) -> dict[str, str]:
     """The environment of a driver whose zoo processes find the device full at the files matching ``pattern``."""
     root = str(Path(__file__).resolve().parents[1])
     return single_thread_env(PYTHONPATH=f"{ENOSPC_HOOK}{os.pathsep}{root}", SB3_T4_TEST_ENOSPC=pattern)
-
-
-def run_command(args: list[str], cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
-    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
-    return subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
 
 
 def one_error_line(result: subprocess.CompletedProcess | str) -> str:

@@ -19,6 +19,7 @@ from pathlib import Path
 import optuna
 import pytest
 import yaml
+from conftest import wait_until
 
 import sb3_t4.zoo
 from sb3_t4.experiments.runner import single_thread_env
@@ -308,16 +309,6 @@ def test_worker_seeds_count_every_seed_handed_out(recorded):
         for value in range(5):
             legacy.add_trial(optuna.trial.create_trial(state=optuna.trial.TrialState.COMPLETE, value=float(value)))
         assert tune.worker_seeds(legacy, 1, 2) == [6, 7] and tune.worker_seeds(legacy, 1, 2) == [8, 9]
-
-
-def wait_until(condition, what: str, timeout: float = 120.0):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def tagged_running(storage: Path, name: str) -> int:

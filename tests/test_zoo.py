@@ -383,70 +383,52 @@ def test_zoo_train_then_enjoy(algo, tmp_path):
     assert "Episode Reward" in enjoyed.stdout
 
 
+def train_then_enjoy_all(algos: list[str], env_id: str, small: list[str], enjoy_steps: int, cwd: Path) -> dict:
+    """
+    ``rl_zoo3.train`` of every algo on ``env_id`` at once (to save time), each with ``small`` and its
+    :func:`trace_params`; each saved model has them and its operator, and ``rl_zoo3.enjoy`` loads it and plays
+    ``enjoy_steps`` steps. The loaded models and saved configs, by algo.
+    """
+    command = f"-m rl_zoo3.train --env {env_id} -n 200 --seed 0 -f logs --eval-freq -1 --algo"
+    python_concurrently(*[[*command.split(), algo, "-params", *small, *as_cli(trace_params(algo))] for algo in algos], cwd=cwd)
+    trained = {}
+    for algo in algos:
+        run = run_dir(cwd / "logs", algo, env_id)
+        config = saved_config(run, env_id)
+        assert config["operator"] == ZOO_ALGOS[algo].operator
+        trained[algo] = check_model(run / f"{env_id}.zip", algo, ZOO_ALGOS[algo].operator, trace_params(algo)), config
+    command = f"-m rl_zoo3.enjoy --env {env_id} -f logs/ --no-render -n {enjoy_steps} --algo"
+    for algo, enjoyed in zip(algos, python_concurrently(*[[*command.split(), algo] for algo in algos], cwd=cwd), strict=True):
+        assert f"Loading {Path('logs') / algo / f'{env_id}_1' / f'{env_id}.zip'}" in enjoyed
+        assert "Episode Reward" in enjoyed
+    return trained
+
+
 @pytest.mark.parametrize("backbone", ["dqn", "qrdqn"])
 def test_discrete_zoo_train_then_enjoy(backbone, tmp_path):
     """The same for ``<backbone>_t4``, ``_nstep``, ``_pql``, ``_retrace`` on CartPole-v1, the four at once (to save time)."""
     algos = [algo for algo in DISCRETE if ZOO_ALGOS[algo].backbone == backbone]
     # the YAML's train_freq 256 / gradient_steps 128 would be 128 updates of a [256, 256] network: smaller here
     small = [LEARNING_STARTS.replace("100", "50"), TINY_NET, "train_freq:50", "gradient_steps:2", "batch_size:16"]
-    command = "-m rl_zoo3.train --env CartPole-v1 -n 200 --seed 0 -f logs --eval-freq -1 --algo"
-    python_concurrently(
-        *[[*command.split(), algo, "-params", *small, *as_cli(trace_params(algo))] for algo in algos], cwd=tmp_path
-    )
-    for algo in algos:
-        run = run_dir(tmp_path / "logs", algo, "CartPole-v1")
-        model = check_model(run / "CartPole-v1.zip", algo, ZOO_ALGOS[algo].operator, trace_params(algo))
+    # CartPole-v1 truncates at 500 steps: 500 enjoyed steps end at least one episode
+    for model, _ in train_then_enjoy_all(algos, "CartPole-v1", small, 500, tmp_path).values():
         assert model._n_updates > 0 and model.exploration_final_eps == 0.04  # trained; the YAML's other keys kept
-        assert saved_config(run, "CartPole-v1")["operator"] == ZOO_ALGOS[algo].operator
-    # CartPole-v1 truncates at 500 steps: -n 500 ends at least one episode
-    command = "-m rl_zoo3.enjoy --env CartPole-v1 -f logs/ --no-render -n 500 --algo"
-    for algo, enjoyed in zip(
-        algos, python_concurrently(*[[*command.split(), algo] for algo in algos], cwd=tmp_path), strict=True
-    ):
-        assert f"Loading {Path('logs') / algo / 'CartPole-v1_1' / 'CartPole-v1.zip'}" in enjoyed
-        assert "Episode Reward" in enjoyed
 
 
 def test_tqc_zoo_train_then_enjoy(tmp_path):
     """``tqc_t4``, ``tqc_nstep``, ``tqc_pql``, ``tqc_retrace`` on Pendulum-v1, the four at once (to save time)."""
     small = [LEARNING_STARTS, TINY_NET.replace("[32]", "[32], n_quantiles=5"), "batch_size:32"]
-    command = "-m rl_zoo3.train --env Pendulum-v1 -n 200 --seed 0 -f logs --eval-freq -1 --algo"
-    python_concurrently(
-        *[[*command.split(), algo, "-params", *small, *as_cli(trace_params(algo))] for algo in TQC_ALGOS], cwd=tmp_path
-    )
-    for algo in TQC_ALGOS:
-        run = run_dir(tmp_path / "logs", algo, "Pendulum-v1")
-        model = check_model(run / "Pendulum-v1.zip", algo, ZOO_ALGOS[algo].operator, trace_params(algo))
+    for model, config in train_then_enjoy_all(TQC_ALGOS, "Pendulum-v1", small, 200, tmp_path).values():
         assert model._n_updates > 0 and model.critic.n_quantiles == 5
-        config = saved_config(run, "Pendulum-v1")
-        assert config["operator"] == ZOO_ALGOS[algo].operator and config["learning_rate"] == 1e-3  # the YAML's other keys
-    command = "-m rl_zoo3.enjoy --env Pendulum-v1 -f logs/ --no-render -n 200 --algo"
-    for algo, enjoyed in zip(
-        TQC_ALGOS, python_concurrently(*[[*command.split(), algo] for algo in TQC_ALGOS], cwd=tmp_path), strict=True
-    ):
-        assert f"Loading {Path('logs') / algo / 'Pendulum-v1_1' / 'Pendulum-v1.zip'}" in enjoyed
-        assert "Episode Reward" in enjoyed
+        assert config["learning_rate"] == 1e-3  # the YAML's other keys
 
 
 def test_crossq_zoo_train_then_enjoy(tmp_path):
     """``crossq_t4``, ``crossq_nstep``, ``crossq_pql``, ``crossq_retrace`` on Pendulum-v1, the four at once."""
     small = [LEARNING_STARTS, TINY_NET, "batch_size:32"]
-    command = "-m rl_zoo3.train --env Pendulum-v1 -n 200 --seed 0 -f logs --eval-freq -1 --algo"
-    python_concurrently(
-        *[[*command.split(), algo, "-params", *small, *as_cli(trace_params(algo))] for algo in CROSSQ_ALGOS], cwd=tmp_path
-    )
-    for algo in CROSSQ_ALGOS:
-        run = run_dir(tmp_path / "logs", algo, "Pendulum-v1")
-        model = check_model(run / "Pendulum-v1.zip", algo, ZOO_ALGOS[algo].operator, trace_params(algo))
+    for model, _ in train_then_enjoy_all(CROSSQ_ALGOS, "Pendulum-v1", small, 200, tmp_path).values():
         assert model._n_updates > 0 and model.policy_delay == 2  # trained; the YAML's other keys kept
         assert model.actor.optimizer.defaults["betas"] == (0.5, 0.999)  # CrossQ's Adam
-        assert saved_config(run, "Pendulum-v1")["operator"] == ZOO_ALGOS[algo].operator
-    command = "-m rl_zoo3.enjoy --env Pendulum-v1 -f logs/ --no-render -n 200 --algo"
-    for algo, enjoyed in zip(
-        CROSSQ_ALGOS, python_concurrently(*[[*command.split(), algo] for algo in CROSSQ_ALGOS], cwd=tmp_path), strict=True
-    ):
-        assert f"Loading {Path('logs') / algo / 'Pendulum-v1_1' / 'Pendulum-v1.zip'}" in enjoyed
-        assert "Episode Reward" in enjoyed
 
 
 def test_the_zoos_crossq_gets_a_sampler_in_the_zoos_style():
@@ -533,30 +515,22 @@ def report(log_folder: Path, algo: str) -> list[dict]:
         return list(csv.DictReader(file))
 
 
-def test_literal_optimize_finishes_and_writes_its_report(tmp_path):
-    command = (
-        "-m rl_zoo3.train --algo sac_t4 --env Pendulum-v1 -optimize --n-trials 2 -n 150 -f logs --seed 0 --eval-episodes 1"
-    )
-    python(*command.split(), "-params", LEARNING_STARTS, cwd=tmp_path)
-    rows = report(tmp_path / "logs", "sac_t4")
+@pytest.mark.parametrize(
+    "algo, env_id, learning_starts, zoo_params",
+    [
+        ("sac_t4", "Pendulum-v1", "100", ("learning_rate", "batch_size_pow")),  # the zoo's own SAC sampler
+        ("dqn_t4", "CartPole-v1", "50", ("target_update_interval", "subsample_steps")),  # the zoo's own DQN sampler
+    ],
+)
+def test_literal_optimize_finishes_and_writes_its_report(algo, env_id, learning_starts, zoo_params, tmp_path):
+    command = f"-m rl_zoo3.train --algo {algo} --env {env_id} -optimize --n-trials 2 -n 150 -f logs --seed 0 --eval-episodes 1"
+    python(*command.split(), "-params", LEARNING_STARTS.replace("100", learning_starts), cwd=tmp_path)
+    rows = report(tmp_path / "logs", algo)
     assert len(rows) == 2 and {row["state"] for row in rows} == {"COMPLETE"}
     for row in rows:
         assert 0.0 <= float(row["params_lambda_"]) <= 1.0
         assert 2 <= int(row["params_cap_length"]) <= 10 and row["params_disagreement"] in ("paper", "coupling")
-        assert row["params_learning_rate"] and row["params_batch_size_pow"]  # the zoo's own SAC sampler
-
-
-def test_literal_discrete_optimize_finishes_and_writes_its_report(tmp_path):
-    command = (
-        "-m rl_zoo3.train --algo dqn_t4 --env CartPole-v1 -optimize --n-trials 2 -n 150 -f logs --seed 0 --eval-episodes 1"
-    )
-    python(*command.split(), "-params", LEARNING_STARTS.replace("100", "50"), cwd=tmp_path)
-    rows = report(tmp_path / "logs", "dqn_t4")
-    assert len(rows) == 2 and {row["state"] for row in rows} == {"COMPLETE"}
-    for row in rows:
-        assert 0.0 <= float(row["params_lambda_"]) <= 1.0
-        assert 2 <= int(row["params_cap_length"]) <= 10 and row["params_disagreement"] in ("paper", "coupling")
-        assert row["params_target_update_interval"] and row["params_subsample_steps"]  # the zoo's own DQN sampler
+        assert all(row[f"params_{name}"] for name in zoo_params)
 
 
 def test_two_workers_share_one_study_and_trial_id_replays_a_trial(tmp_path):

@@ -27,6 +27,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
+from sb3_t4.algorithms.rows import SegmentRows, TargetPlan, plan_rows
 from sb3_t4.buffers import SequenceDictReplayBuffer, SequenceReplayBuffer, SequenceSamples
 from sb3_t4.operators import TRACE_ARGUMENTS, TraceOperator, TraceResult, make_operator, operator_class, operator_options
 
@@ -300,6 +301,21 @@ class MultiStepMixin(_Host):
         return self.replay_buffer.sample(
             batch_size, env=self._vec_normalize_env, length=self.trace_operator.max_length, chunk_length=self.chunk_length
         )
+
+    def _segment_rows(self, data: SequenceSamples) -> SegmentRows:
+        """The valid rows of ``data`` (one per stored step with chunks), counted in ``train/target_steps``."""
+        rows = SegmentRows(data.mask > 0, data.storage_rows)
+        self._target_steps += rows.valid.numel()
+        return rows
+
+    def _plan_rows(self, rows: SegmentRows, data: SequenceSamples, log_pi: th.Tensor | None) -> TargetPlan:
+        """
+        The operator's traces of ``data`` (``log_pi`` ``[B, K]`` where it reads the target policy, the behaviour's
+        recorded ``log beta`` where it reads that) and the rows they read: the bootstrap rows and the steps they reach.
+        """
+        op = self.trace_operator
+        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
+        return plan_rows(op, traces)
 
     def _reset_trace_stats(self) -> None:
         # Running sums over the gradient steps of one train() call, kept as tensors (no device sync per step):

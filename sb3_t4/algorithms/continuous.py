@@ -12,10 +12,13 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.preprocessing import get_action_dim
 
 from sb3_t4.algorithms.base import MultiStepMixin
+from sb3_t4.algorithms.rows import RowSet, SegmentRows
+from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import (
     is_gaussian_noise,
     noise_gaussian,
@@ -152,3 +155,36 @@ class SoftActorMixin(ContinuousMultiStepMixin):
             buffer_action.astype(np.float32), mean.cpu().numpy(), log_std.cpu().numpy(), self.actor.action_dist.epsilon
         )
         return buffer_action, log_prob.astype(np.float32)
+
+    def _target_policy(
+        self, rows: SegmentRows, data: SequenceSamples
+    ) -> tuple[SquashedDiagGaussianDistribution | None, th.Tensor | None]:
+        """
+        The target policy pi at ``s_1 .. s_{L-1}``, for the operators that read it: the current actor's distribution at
+        ``s_{i+1}`` of every valid row of ``rows`` and ``log pi(a_j | s_j)``, step-indexed ``[B, K]``; ``None, None``
+        for the other operators.
+        """
+        if not self.trace_operator.reads_target_policy:
+            return None, None
+        mean, log_std, _ = self.actor.get_action_dist_params(rows.valid_rows.take(data.next_observations))
+        policy = self.actor.action_dist.proba_distribution(mean, log_std)
+        return policy, rows.to_steps(policy.log_prob(rows.successors(data.actions)))
+
+    def _bootstrap_actions(
+        self,
+        policy: SquashedDiagGaussianDistribution | None,
+        rows: SegmentRows,
+        bootstrap: RowSet,
+        observations: th.Tensor,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        ``a~ ~ pi(. | s_{i+1})`` and ``log pi(a~ | s_{i+1})`` at the rows of ``bootstrap``, whose ``s_{i+1}`` are
+        ``observations``: from pi's distribution where :meth:`_target_policy` evaluated it (one draw per valid row, those
+        of ``bootstrap`` kept), otherwise from an actor pass at ``observations`` (with gSDE, from its latent features).
+        """
+        if policy is None:
+            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(observations)
+            return self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
+        keep = rows.position(bootstrap.flat)
+        all_actions = policy.sample()
+        return all_actions[keep], policy.log_prob(all_actions, policy.gaussian_actions)[keep]

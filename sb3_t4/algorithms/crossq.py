@@ -15,7 +15,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch.nn import functional as F
 
 from sb3_t4.algorithms.continuous import SoftActorMixin
-from sb3_t4.algorithms.rows import SegmentRows, plan_rows, take_rows
+from sb3_t4.algorithms.rows import take_rows
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceResult
 
@@ -168,20 +168,13 @@ class CrossQMultiStep(SoftActorMixin, CrossQ):
         :param ent_coef: ``alpha``
         :return: ``Q_k(s_0, a_0)`` ``[n_critics, B, 1]`` with gradient, and the operator's result (``targets`` ``[B]``)
         """
-        op = self.trace_operator
-        rows = SegmentRows(data.mask > 0, data.storage_rows)  # the actor's rows: one per stored step with chunks
-        self._target_steps += rows.valid.numel()
+        rows = self._segment_rows(data)  # the actor's rows: one per stored step with chunks
         with th.no_grad():
             # The actor in evaluation mode for its batch renormalisation (running statistics), as CrossQ samples a~
             self.actor.set_bn_training_mode(False)
             # The target policy pi at s_1 .. s_{L-1} (operators that read it): the current actor's log pi(a_j | s_j)
-            policy, log_pi = None, None
-            if op.reads_target_policy:
-                mean, log_std, _ = self.actor.get_action_dist_params(rows.valid_rows.take(data.next_observations))
-                policy = self.actor.action_dist.proba_distribution(mean, log_std)
-                log_pi = rows.to_steps(policy.log_prob(rows.successors(data.actions)))
-            traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
-            plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+            policy, log_pi = self._target_policy(rows, data)
+            plan = self._plan_rows(rows, data, log_pi)  # the bootstrap rows and the steps those traces reach
             # Select action according to policy: a~ at s_{i+1} of every bootstrap row, drawn once per stored step (from
             # pi's distribution when it was evaluated: one draw per valid row; with gSDE, from its latent features)
             if policy is None:
@@ -191,9 +184,9 @@ class CrossQMultiStep(SoftActorMixin, CrossQ):
                 next_actions, next_log_prob = bootstrap.back(next_actions), bootstrap.back(next_log_prob)
             else:
                 keep = rows.position(plan.v_index)
-                all_actions = policy.sample()
-                next_actions = all_actions[keep]
-                next_log_prob = policy.log_prob(all_actions, policy.gaussian_actions)[keep]
+                draws = policy.sample()
+                next_actions = draws[keep]
+                next_log_prob = policy.log_prob(draws, policy.gaussian_actions)[keep]
 
         # Joint forward pass of obs/next_obs and actions/next_state_actions (and the steps' obs/actions): the batch
         # statistics are those of every pair the update evaluates, each once per segment (th.cat also joins DictObs)

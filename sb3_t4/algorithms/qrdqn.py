@@ -11,7 +11,7 @@ from sb3_contrib.common.utils import quantile_huber_loss
 from sb3_contrib.qrdqn.policies import QRDQNPolicy
 
 from sb3_t4.algorithms.discrete import DiscreteMultiStepMixin
-from sb3_t4.algorithms.rows import SegmentRows, plan_rows, take_rows
+from sb3_t4.algorithms.rows import take_rows
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceResult
 
@@ -107,8 +107,7 @@ class QRDQNMultiStep(DiscreteMultiStepMixin, QRDQN):
         :return: the operator's result; ``targets`` is ``[B, N]``, ``N`` = ``n_quantiles``
         """
         op = self.trace_operator
-        rows = SegmentRows(data.mask > 0, data.storage_rows)  # the valid rows: one per stored step with chunks
-        self._target_steps += rows.valid.numel()
+        rows = self._segment_rows(data)  # the valid rows: one per stored step with chunks
         # Operators that read pi or Qbar(s_j, a_j): one target-network pass over the valid rows (s_j is s_{i+1} of row
         # j - 1), which gives pi, V and Qbar alike
         quantiles, greedy, log_pi = None, None, None
@@ -118,8 +117,7 @@ class QRDQNMultiStep(DiscreteMultiStepMixin, QRDQN):
             if op.reads_target_policy:  # greedy for the target network: log pi(a_{i+1} | s_{i+1}) is 0 or -inf
                 successors = rows.successors(data.actions).reshape(-1).long()  # a_{i+1} beside s_{i+1}
                 log_pi = rows.to_steps(th.where(successors == greedy, 0.0, -math.inf))
-        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
-        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        plan = self._plan_rows(rows, data, log_pi)  # the bootstrap rows and the steps those traces reach
         if quantiles is None or greedy is None:
             # Compute the quantiles of next observation, at the bootstrap rows only
             bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)

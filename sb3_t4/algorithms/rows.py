@@ -250,6 +250,23 @@ class TargetPlan(NamedTuple):
         return op.complete(self.traces, rewards, terminations, mask, values, steps, self.lengths)
 
 
+def with_steps(
+    rows: SegmentRows, plan: TargetPlan, data: SequenceSamples, observations: th.Tensor, actions: th.Tensor
+) -> tuple[th.Tensor, th.Tensor, RowSet | None]:
+    """
+    One batch of pairs for a critic pass: ``(observations, actions)`` (the bootstrap rows' ``(s_{i+1}, a~)``), then
+    ``(s_j, a_j)`` at the steps the traces reach, one per stored step, when the operator reads ``Qbar`` (``th.cat``
+    also joins :class:`~sb3_t4.buffers.DictObs`, key by key).
+
+    :return: the observations and actions, and the steps' :class:`RowSet` (``None`` without ``Qbar``): the pass's values
+        past ``actions.shape[0]`` are the steps', which ``steps.back`` puts in the order of :attr:`TargetPlan.q_index`
+    """
+    if plan.q_index is None:
+        return observations, actions, None
+    steps = rows.select(plan.q_index)
+    return th.cat([observations, steps.take(data.observations)]), th.cat([actions, steps.take(data.actions)]), steps
+
+
 def plan_rows(operator: TraceOperator, traces: Traces) -> TargetPlan:
     """
     Which values ``operator`` reads given its traces: ``V`` at ``i < E`` (at ``i = E - 1`` only when it bootstraps at

@@ -13,7 +13,7 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
 from sb3_t4.algorithms.continuous import ContinuousMultiStepMixin, check_behaviour_noise
-from sb3_t4.algorithms.rows import SegmentRows, plan_rows
+from sb3_t4.algorithms.rows import with_steps
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.densities import clipped_gaussian_log_prob, clipped_gaussian_log_prob_np
 from sb3_t4.operators import TraceOperator, TraceResult, operator_class
@@ -148,16 +148,13 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         :param data: ``[B, K]`` segments from the buffer
         :return: the operator's result; ``targets`` is ``[B]``
         """
-        op = self.trace_operator
-        rows = SegmentRows(data.mask > 0, data.storage_rows)  # the valid rows: one per stored step with chunks
-        self._target_steps += rows.valid.numel()
+        rows = self._segment_rows(data)  # the valid rows: one per stored step with chunks
         # The target policy pi at s_1 .. s_{L-1} (operators that read it): the target actor's smoothed density
         means, log_pi = None, None
-        if op.reads_target_policy:
+        if self.trace_operator.reads_target_policy:
             means = self.actor_target(rows.valid_rows.take(data.next_observations))  # [n_valid, d]
             log_pi = rows.to_steps(clipped_gaussian_log_prob(rows.successors(data.actions), means, self.target_policy_noise))
-        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
-        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        plan = self._plan_rows(rows, data, log_pi)  # the bootstrap rows and the steps those traces reach
         bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)
         next_observations = bootstrap.take(data.next_observations)
         # Select action according to policy and add clipped noise (the target actor's means of pi, where evaluated)
@@ -169,11 +166,7 @@ class TD3MultiStep(ContinuousMultiStepMixin, TD3):
         noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
         next_actions = (means + noise).clamp(-1, 1)
         # Compute the next Q-values: min over all critics targets, with Qbar(s_j, a_j) at the steps in the same pass
-        observations, actions = next_observations, next_actions
-        steps = None if plan.q_index is None else rows.select(plan.q_index)
-        if steps is not None:  # (th.cat also joins DictObs, key by key)
-            observations = th.cat([observations, steps.take(data.observations)])
-            actions = th.cat([actions, steps.take(data.actions)])
+        observations, actions, steps = with_steps(rows, plan, data, next_observations, next_actions)
         q_values = th.min(th.cat(self.critic_target(observations, actions), dim=1), dim=1).values
         next_q_values = q_values[: next_actions.shape[0]]
         q_taken = None if steps is None else steps.back(q_values[next_actions.shape[0] :])

@@ -10,7 +10,7 @@ from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_t4.algorithms.continuous import SoftActorMixin
-from sb3_t4.algorithms.rows import SegmentRows, plan_rows
+from sb3_t4.algorithms.rows import with_steps
 from sb3_t4.buffers import SequenceSamples
 from sb3_t4.operators import TraceResult
 
@@ -148,35 +148,16 @@ class TQCMultiStep(SoftActorMixin, TQC):
         :param ent_coef: ``alpha``
         :return: the operator's result; ``targets`` is ``[B, N]``, ``N`` = :attr:`n_target_atoms`
         """
-        op = self.trace_operator
-        rows = SegmentRows(data.mask > 0, data.storage_rows)  # the valid rows: one per stored step with chunks
-        self._target_steps += rows.valid.numel()
+        rows = self._segment_rows(data)  # the valid rows: one per stored step with chunks
         # The target policy pi at s_1 .. s_{L-1} (operators that read it): the current actor's log pi(a_j | s_j)
-        policy, log_pi = None, None
-        if op.reads_target_policy:
-            mean, log_std, _ = self.actor.get_action_dist_params(rows.valid_rows.take(data.next_observations))
-            policy = self.actor.action_dist.proba_distribution(mean, log_std)
-            log_pi = rows.to_steps(policy.log_prob(rows.successors(data.actions)))
-        traces = op.traces(rows.mask, log_pi=log_pi, log_mu=data.log_probs if op.reads_behaviour else None)
-        plan = plan_rows(op, traces)  # the bootstrap rows and the steps those traces reach
+        policy, log_pi = self._target_policy(rows, data)
+        plan = self._plan_rows(rows, data, log_pi)  # the bootstrap rows and the steps those traces reach
         bootstrap = rows.select(plan.v_index, every_row=plan.v_every_row)
         next_observations = bootstrap.take(data.next_observations)
-        # Select action according to policy: a~ at s_{i+1} of the bootstrap rows (from pi's distribution when it was
-        # evaluated: one draw per valid row, kept at the bootstrap rows; with gSDE, from its latent features)
-        if policy is None:
-            mean, log_std, dist_kwargs = self.actor.get_action_dist_params(next_observations)
-            next_actions, next_log_prob = self.actor.action_dist.log_prob_from_params(mean, log_std, **dist_kwargs)
-        else:
-            keep = rows.position(bootstrap.flat)
-            all_actions = policy.sample()
-            next_actions = all_actions[keep]
-            next_log_prob = policy.log_prob(all_actions, policy.gaussian_actions)[keep]
+        # Select action according to policy: a~ at s_{i+1} of the bootstrap rows
+        next_actions, next_log_prob = self._bootstrap_actions(policy, rows, bootstrap, next_observations)
         # Compute and cut quantiles at the next state, with the atoms of Qbar(s_j, a_j) at the steps in the same pass
-        observations, actions = next_observations, next_actions
-        steps = None if plan.q_index is None else rows.select(plan.q_index)
-        if steps is not None:  # (th.cat also joins DictObs, key by key)
-            observations = th.cat([observations, steps.take(data.observations)])
-            actions = th.cat([actions, steps.take(data.actions)])
+        observations, actions, steps = with_steps(rows, plan, data, next_observations, next_actions)
         quantiles = self.critic_target(observations, actions)  # [n, n_critics, n_quantiles]
         # Sort and drop top k quantiles to control overestimation
         atoms, _ = th.sort(quantiles.reshape(quantiles.shape[0], -1))

@@ -38,7 +38,6 @@ import argparse
 import os
 import shlex
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -53,8 +52,9 @@ from sb3_t4.experiments.backends import (
     connect_ray,
     parse_slurm_time,
     run_command,
+    start_command,
 )
-from sb3_t4.experiments.runner import baseline_config, is_zoo_baseline, parent_death_kill, single_thread_env
+from sb3_t4.experiments.runner import baseline_config, is_zoo_baseline
 
 __all__ = ["add_arguments", "main", "open_storage", "retrain_command", "tune", "worker_arguments"]
 
@@ -269,25 +269,7 @@ class _LocalWorkers:
     """The workers as child processes of the driver, which die with it (a driver killed takes its workers along)."""
 
     def __init__(self, runs: list[tuple[list[str], Path]], extra_env: dict[str, str]):
-        self.processes = []
-        for arguments, folder in runs:
-            folder.mkdir(parents=True, exist_ok=True)
-            log = open(folder / "train.log", "w")
-            command = [sys.executable, *arguments]
-            log.write("$ " + " ".join(command) + "\n")
-            log.flush()
-            env = single_thread_env(**extra_env)
-            process = subprocess.Popen(
-                command,
-                cwd=folder,
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-                preexec_fn=parent_death_kill(),
-            )
-            log.close()
-            self.processes.append(process)
+        self.processes = [start_command(arguments, folder, extra_env) for arguments, folder in runs]
 
     def poll(self) -> list[int | None]:
         return [process.poll() for process in self.processes]

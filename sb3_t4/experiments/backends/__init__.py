@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from sb3_t4.experiments.backends.core import INSTALL, Backend, BackendError, Outcome, require, run_command
+from sb3_t4.experiments.backends.core import INSTALL, Backend, BackendError, Outcome, require, run_command, start_command
 from sb3_t4.experiments.backends.local import LocalBackend
 from sb3_t4.experiments.backends.ray_cluster import RAY_FLAGS, RayBackend, connect_ray
 from sb3_t4.experiments.backends.slurm import SLURM_FLAGS, SlurmBackend, estimated_minutes, parse_slurm_time
@@ -49,6 +49,7 @@ __all__ = [
     "parse_slurm_time",
     "require",
     "run_command",
+    "start_command",
 ]
 
 

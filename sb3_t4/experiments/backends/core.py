@@ -130,37 +130,43 @@ class Backend(abc.ABC):
         return None
 
 
-def run_command(arguments: list[str], folder: str, extra_env: dict[str, str] | None = None) -> int:
+def start_command(arguments: list[str], folder: Path, extra_env: dict[str, str] | None = None) -> subprocess.Popen:
     """
-    Run ``python ARGUMENTS`` (this process's interpreter) in ``folder`` (created), its output in ``folder/train.log``,
-    with one thread; return its exit status. The tuning workers run through it on every backend; the command dies with
-    the thread that runs this (a cancelled Ray task, an ended Slurm job).
+    Start ``python ARGUMENTS`` (this process's interpreter) in ``folder`` (created), with one thread, in a session of
+    its own that dies with this process's thread, its output in ``folder/train.log`` after a ``$ command`` line.
     """
     command = [sys.executable, *arguments]
-    path = Path(folder)
-    path.mkdir(parents=True, exist_ok=True)
-    env = single_thread_env(**(extra_env or {}))
-    with open(path / "train.log", "w") as log:
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "train.log", "w") as log:
         log.write("$ " + " ".join(command) + "\n")
         log.flush()
-        process = subprocess.Popen(
+        return subprocess.Popen(
             command,
-            cwd=path,
-            env=env,
+            cwd=folder,
+            env=single_thread_env(**(extra_env or {})),
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
             preexec_fn=parent_death_kill(),
         )
+
+
+def run_command(arguments: list[str], folder: str, extra_env: dict[str, str] | None = None) -> int:
+    """
+    Run ``python ARGUMENTS`` in ``folder`` as :func:`start_command` starts it; return its exit status. The tuning workers
+    run through it on every backend; the command dies with the thread that runs this (a cancelled Ray task, an ended
+    Slurm job).
+    """
+    process = start_command(arguments, Path(folder), extra_env)
+    try:
+        return process.wait()
+    except BaseException:
         try:
-            return process.wait()
-        except BaseException:
-            try:
-                os.killpg(process.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            process.wait()
-            raise
+            os.killpg(process.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        process.wait()
+        raise
 
 
 #: The status of a run whose folder was found finished when it was to be emptied (finished by another process).
