@@ -344,11 +344,44 @@ def effective_lengths(coefs: th.Tensor) -> th.Tensor:
 # --------------------------------------------------------------------------------------
 
 
-class Traces(NamedTuple):
-    """Trace coefficients ``c`` ``[B, K]`` and, for T4, the disagreement probabilities ``p`` ``[B, K]``."""
+def _warn_disagreement_renamed(old: str, new: str) -> None:
+    warnings.warn(
+        f"{old} (the tensor p) is deprecated and will be removed in sb3_t4 0.4.0; use {new} (T4's option "
+        "disagreement, the proxy's name, keeps its name)",
+        DeprecationWarning,
+        stacklevel=3,
+    )
 
+
+class _TraceFields(NamedTuple):
     coefs: th.Tensor
-    disagreement: th.Tensor | None = None
+    disagreement_probs: th.Tensor | None = None
+
+
+class Traces(_TraceFields):
+    """
+    Trace coefficients ``c`` ``[B, K]`` (:attr:`coefs`) and, for T4, the disagreement probabilities ``p`` ``[B, K]``
+    (:attr:`disagreement_probs`, ``None`` for the other operators). ``disagreement=``, the keyword of ``p`` until
+    sb3_t4 0.3.0, still works, with a ``DeprecationWarning``.
+    """
+
+    __slots__ = ()
+
+    def __new__(
+        cls, coefs: th.Tensor, disagreement_probs: th.Tensor | None = None, *, disagreement: th.Tensor | None = None
+    ) -> Traces:
+        if disagreement is not None:
+            if disagreement_probs is not None:
+                raise TypeError("Traces() got both disagreement= and disagreement_probs= (the new name of disagreement=)")
+            _warn_disagreement_renamed("Traces(disagreement=...)", "Traces(disagreement_probs=...)")
+            disagreement_probs = disagreement
+        return super().__new__(cls, coefs, disagreement_probs)
+
+    @property
+    def disagreement(self) -> th.Tensor | None:
+        """``p`` under its name until sb3_t4 0.3.0 (deprecated: :attr:`disagreement_probs`)."""
+        _warn_disagreement_renamed("Traces.disagreement", "Traces.disagreement_probs")
+        return self.disagreement_probs
 
 
 class TraceResult(NamedTuple):
@@ -357,13 +390,19 @@ class TraceResult(NamedTuple):
     targets: th.Tensor  # [B], or [B, N] when the values carry N quantiles (TraceOperator.complete)
     lengths: th.Tensor  # [B] int64, E, the effective length (docs/operators.md section 5)
     coefs: th.Tensor  # [B, K], c_j (0 at column 0 and past the valid length), as Traces.coefs
-    disagreement: th.Tensor | None  # [B, K] T4's p_j, None for the other operators
+    disagreement_probs: th.Tensor | None  # [B, K] T4's p_j, as Traces.disagreement_probs; None for the other operators
 
     @property
     def traces(self) -> th.Tensor:
         """The trace coefficients under their 0.1.0 name (deprecated: :attr:`coefs`)."""
         warnings.warn("TraceResult.traces is deprecated; use TraceResult.coefs", DeprecationWarning, stacklevel=2)
         return self.coefs
+
+    @property
+    def disagreement(self) -> th.Tensor | None:
+        """``p`` under its name until sb3_t4 0.3.0 (deprecated: :attr:`disagreement_probs`)."""
+        _warn_disagreement_renamed("TraceResult.disagreement", "TraceResult.disagreement_probs")
+        return self.disagreement_probs
 
 
 class TraceOperator(ABC):
@@ -571,7 +610,7 @@ class TraceOperator(ABC):
                 per_column(traces.coefs),
             )
             targets = flat.reshape(batch, n)
-        return TraceResult(targets, lengths, traces.coefs, traces.disagreement)
+        return TraceResult(targets, lengths, traces.coefs, traces.disagreement_probs)
 
     def targets(self, *args: Any, **kwargs: Any) -> tuple[th.Tensor, th.Tensor]:
         """``(targets [B], lengths [B])`` of :meth:`compute`, which takes the same arguments."""

@@ -76,7 +76,7 @@ def test_logged_trace_statistics_are_the_means_over_the_train_call(algo):
     model.train(gradient_steps=3, batch_size=64)
     later = th.cat([later_valid(mask) for _, mask in seen])
     traces = th.cat([result.coefs for result, _ in seen])
-    p = th.cat([result.disagreement for result, _ in seen])
+    p = th.cat([result.disagreement_probs for result, _ in seen])
     lengths = th.cat([result.lengths for result, _ in seen]).double()
     values = model.logger.name_to_value
     assert len(seen) == 3 and (later.sum(dim=1) < model.cap_length - 1).any()  # segments cut short are in the batches
@@ -374,7 +374,7 @@ def test_closed_form_nstep_target_equals_the_general_path(algo):
     general = multistep_target(model, data, ent_coef)
     th.testing.assert_close(fast.targets, general.targets, rtol=1e-5, atol=1e-5)
     assert th.equal(fast.lengths, general.lengths) and th.equal(fast.coefs, general.coefs)
-    assert fast.disagreement is None and general.disagreement is None
+    assert fast.disagreement_probs is None and general.disagreement_probs is None
 
     class Halved(NStep):  # a subclass that changes the returns keeps the general path
         def returns(self, rewards, terminations, mask, next_values, q_taken, coefs):

@@ -300,12 +300,12 @@ def assert_matches_reference(name, kind, gamma, lam, batch, rtol, atol):
     assert result.lengths.tolist() == ref_lengths
     th.testing.assert_close(result.coefs, th.tensor(ref_traces, dtype=result.coefs.dtype), rtol=rtol, atol=atol)
     if name == "t4":
-        assert result.disagreement is not None
+        assert result.disagreement_probs is not None
         th.testing.assert_close(
-            result.disagreement, th.tensor(ref_probs, dtype=result.disagreement.dtype), rtol=rtol, atol=atol
+            result.disagreement_probs, th.tensor(ref_probs, dtype=result.disagreement_probs.dtype), rtol=rtol, atol=atol
         )
     else:
-        assert result.disagreement is None
+        assert result.disagreement_probs is None
     targets, lengths = op.targets(**inputs)
     th.testing.assert_close(targets, result.targets, rtol=0.0, atol=0.0)
     assert th.equal(lengths, result.lengths)
@@ -350,7 +350,7 @@ def test_float64_inputs(name, kind):
     if name in ("retrace", "t4"):
         assert result.coefs.dtype == th.float64
     if name == "t4":
-        assert result.disagreement.dtype == th.float64
+        assert result.disagreement_probs.dtype == th.float64
 
 
 @pytest.mark.parametrize("garbage", [NAN, INF, -INF, 1e30])
@@ -595,7 +595,7 @@ def test_t4_handmade_truncation(kind, gamma, length, p, u, k_hat):
     expected_traces = [lam if 1 <= j < k_hat else 0.0 for j in range(5)]
     assert result.coefs[0].tolist() == pytest.approx(expected_traces, abs=1e-7)
     expected_p = [p[j] if 1 <= j < length else 0.0 for j in range(5)]
-    assert result.disagreement[0].tolist() == pytest.approx(expected_p, abs=1e-6)
+    assert result.disagreement_probs[0].tolist() == pytest.approx(expected_p, abs=1e-6)
     rows = {k: v[0].tolist() for k, v in seg.items()}
     expected = closed_retrace(
         gamma, rows["rewards"], rows["terminations"], rows["next_values"], rows["q_taken"], expected_traces, length
@@ -645,7 +645,7 @@ def test_t4_p_one_gives_min_length_horizon(kind, gamma, k):
     assert result.lengths.tolist() == [min(int(n), horizon) for n in lengths.tolist()]
     assert th.isfinite(result.targets).all()
     valid_later = later_valid(mask)
-    assert th.all(result.disagreement[valid_later] == 1.0)
+    assert th.all(result.disagreement_probs[valid_later] == 1.0)
 
 
 @pytest.mark.parametrize(
@@ -675,7 +675,7 @@ def test_t4_p_zero_gives_one(kind, log_pi, log_mu):
         uniform=th.zeros(batch_size, k),  # even u = 0 does not satisfy u < p = 0
     )
     assert result.lengths.tolist() == [1] * batch_size
-    assert th.all(result.disagreement == 0.0)
+    assert th.all(result.disagreement_probs == 0.0)
     assert th.all(result.coefs == 0.0)
     th.testing.assert_close(result.targets, th.full((batch_size,), 2.0))  # 1 + 1 * V_0
 
@@ -771,8 +771,8 @@ def test_infinities_t4(kind, column):
     batch["uniform"] = th.full((rows, 4), 0.5)
     result = make_operator("t4", 0.9, 1.0, disagreement=kind).compute(**batch)
     expected = th.tensor([case[column] for case in INFINITY_CASES])
-    th.testing.assert_close(result.disagreement[:, 1], expected, rtol=1e-6, atol=1e-6)
-    for tensor in result.targets, result.coefs, result.disagreement:
+    th.testing.assert_close(result.disagreement_probs[:, 1], expected, rtol=1e-6, atol=1e-6)
+    for tensor in result.targets, result.coefs, result.disagreement_probs:
         assert th.isfinite(tensor).all()
     ref_targets, ref_lengths, _, _ = ref_batch("t4", 0.9, 1.0, batch, kind)
     th.testing.assert_close(result.targets, th.tensor(ref_targets), rtol=1e-5, atol=1e-5)
@@ -1052,3 +1052,28 @@ def test_the_renamed_keywords_still_work_with_a_deprecation_warning():
     with pytest.warns(DeprecationWarning, match="use valid_lengths="):
         old = nstep_return_from_last(rewards, terminations, lengths=lengths, last_values=values, gamma=0.9)
     assert th.equal(old, nstep_return_from_last(rewards, terminations, lengths, values, 0.9))
+
+
+def test_the_tensor_p_under_its_old_name_disagreement_still_reads_with_a_deprecation_warning():
+    """
+    ``Traces.disagreement`` and ``TraceResult.disagreement`` (the tensor ``p`` until 0.3.0) are ``disagreement_probs``,
+    with a warning that names it; ``Traces(coefs, disagreement=p)`` builds the same traces, and cannot be given both.
+    T4's option keeps its name.
+    """
+    generator = th.Generator().manual_seed(1)
+    mask = th.ones(3, 4)
+    log_pi, log_mu = th.log(th.rand(3, 4, generator=generator)), th.log(th.rand(3, 4, generator=generator))
+    op = make_operator("t4", 0.9, 0.5, disagreement="coupling")
+    traces = op.traces(mask, log_pi, log_mu, generator=generator)
+    assert op.disagreement == "coupling" and traces._fields == ("coefs", "disagreement_probs")
+    assert traces.disagreement_probs is not None and (traces.disagreement_probs[:, 1:] > 0).any()
+    with pytest.warns(DeprecationWarning, match="Traces.disagreement .* use Traces.disagreement_probs"):
+        assert traces.disagreement is traces.disagreement_probs
+    result = op.compute(th.rand(3, 4, generator=generator), th.zeros(3, 4), mask, th.rand(3, 4), th.rand(3, 4), log_pi, log_mu)
+    with pytest.warns(DeprecationWarning, match="TraceResult.disagreement .* use TraceResult.disagreement_probs"):
+        assert result.disagreement is result.disagreement_probs
+    with pytest.warns(DeprecationWarning, match=r"use Traces\(disagreement_probs=...\)"):
+        old = Traces(traces.coefs, disagreement=traces.disagreement_probs)
+    assert old == (traces.coefs, traces.disagreement_probs) and isinstance(old, Traces)
+    with pytest.raises(TypeError, match="both disagreement= and disagreement_probs="):
+        Traces(traces.coefs, traces.disagreement_probs, disagreement=traces.disagreement_probs)

@@ -146,10 +146,10 @@ def test_traces_and_disagreement_depend_on_the_policies_only():
             parameter.mul_(1.5)
     th.manual_seed(3)
     after = model._multistep_target(data, ent_coef)
-    assert th.equal(before.coefs, after.coefs) and th.equal(before.disagreement, after.disagreement)
+    assert th.equal(before.coefs, after.coefs) and th.equal(before.disagreement_probs, after.disagreement_probs)
     assert th.equal(before.lengths, after.lengths) and not th.allclose(before.targets, after.targets)
     later = later_valid(data.mask)
-    assert 0.0 < before.disagreement[later].mean() < 1.0
+    assert 0.0 < before.disagreement_probs[later].mean() < 1.0
 
 
 # ---------------------------------------------------------------------------------- training with every operator

@@ -328,8 +328,8 @@ class MultiStepMixin(_Host):
         # Traces and p are zero at column 0 and past the valid length (the traces() contract), so their plain sums
         # are the sums over the valid j >= 1; the buffer's mask is a prefix of ones, so there are sum(mask) - B of them.
         columns = [result.lengths.sum().to(result.coefs.dtype), result.coefs.sum(), mask.sum() - mask.shape[0]]
-        if result.disagreement is not None:
-            columns.append(result.disagreement.nansum())
+        if result.disagreement_probs is not None:
+            columns.append(result.disagreement_probs.nansum())
         stats = th.stack(columns)
         self._trace_stats = stats if self._trace_stats is None else self._trace_stats + stats
         self._trace_segments += result.lengths.numel()
