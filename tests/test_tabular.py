@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch as th
 
@@ -419,6 +420,52 @@ def test_command_line_writes_the_report(tmp_path):
     assert "python -m sb3_t4.tabular --env random" in summary
     for name in ("random_operators.csv", "random_evaluation.csv", "random_meeting.csv", "lemma2.csv", "fig3b_lemma2.png"):
         assert (tmp_path / name).exists()
+
+
+def test_each_section_computes_without_writing_and_its_writer_writes_those_numbers(tmp_path, monkeypatch):
+    """
+    The lab's sections compute in ``experiments`` and write nothing there (the run's folder and the working directory
+    stay empty); ``report``'s writers put those numbers in the CSVs, at the CSVs' 6 significant digits.
+    """
+    from sb3_t4.tabular import experiments, report
+
+    monkeypatch.chdir(tmp_path)
+    config = experiments.LabConfig(
+        envs=["random"], n_states=4, n_actions=2, meeting_samples=100, grid_gammas=[0.5], grid_lambdas=[0.7],
+        grid_caps=[1, 2, math.inf], pairs=[("uniform", "optimal"), ("eps:0.5", "optimal")], out=tmp_path / "out",
+    )  # fmt: skip
+    setup = experiments.build_env("random", config)
+    diagnostics = experiments.diagnostics_results(setup)
+    frame, measured = experiments.lemma2_results([setup], {setup.tag: diagnostics}, t_max=20)
+    rows, main = experiments.meeting_results(setup, config, np.random.default_rng(0))
+    operators = experiments.operators_frame(setup, config)
+    assert list(tmp_path.iterdir()) == []
+    assert main["pair"] == "uniform -> optimal" and len(rows) == 2 and frame["t"].max() == 20
+
+    out = tmp_path / "out"
+    out.mkdir()
+    report.write_diagnostics(setup, config, diagnostics, out)
+    report.write_lemma2([setup], frame, measured, out)
+    report.write_meeting(setup, rows, main, out)
+    report.write_operators(setup, config, operators, out)
+    written = {path.name for path in out.iterdir()}
+    assert written == {
+        *(f"random_{name}" for name in ("state_tv.csv", "overlap.csv", "fig3a.png", "meeting.csv", "meeting.png")),
+        *("random_operators.csv", "random_contraction.png", "lemma2.csv", "fig3b_lemma2.png"),
+    }
+    close = dict(rtol=1e-5, atol=1e-12)
+    state_tv = pd.read_csv(out / "random_state_tv.csv")
+    np.testing.assert_allclose(state_tv["d_eq7"], diagnostics["d"], **close)
+    np.testing.assert_allclose(state_tv["coupling_proxy_mean"], diagnostics["coupling"], **close)
+    np.testing.assert_allclose(pd.read_csv(out / "random_overlap.csv", index_col=0).to_numpy(), diagnostics["rho"], **close)
+    lemma2 = pd.read_csv(out / "lemma2.csv")
+    assert len(lemma2) == len(frame)
+    np.testing.assert_allclose(lemma2["rhs"], frame["rhs"], **close)
+    meeting = pd.read_csv(out / "random_meeting.csv")
+    np.testing.assert_allclose(meeting["ET_initial_exact"], [row["ET_initial_exact"] for row in rows], **close)
+    written_operators = pd.read_csv(out / "random_operators.csv")
+    assert list(written_operators.columns) == list(operators.columns)
+    np.testing.assert_allclose(written_operators["sup_modulus"], operators["sup_modulus"], **close)
 
 
 def test_command_line_refuses_bad_gamma(tmp_path):

@@ -25,13 +25,20 @@ import torch as th
 from sb3_t4.tabular.experiments import (
     LabConfig,
     build_env,
+    diagnostics_results,
     evaluation_frame,
-    run_diagnostics,
-    run_lemma2,
-    run_meeting,
-    run_operators,
+    lemma2_results,
+    meeting_results,
+    operators_frame,
 )
-from sb3_t4.tabular.report import write_evaluation, write_summary
+from sb3_t4.tabular.report import (
+    write_diagnostics,
+    write_evaluation,
+    write_lemma2,
+    write_meeting,
+    write_operators,
+    write_summary,
+)
 
 SECTIONS = ("diagnostics", "lemma2", "meeting", "operators", "evaluation")
 
@@ -194,15 +201,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{setup.tag}] {setup.mdp.n_states} states x {setup.mdp.n_actions} actions", flush=True)
         if "diagnostics" in args.sections or "lemma2" in args.sections:
             begin = time.perf_counter()
-            diagnostics[setup.tag] = run_diagnostics(setup, config, out)
+            diagnostics[setup.tag] = write_diagnostics(setup, config, diagnostics_results(setup), out)
             clock("diagnostics", begin)
         if "meeting" in args.sections:
             begin = time.perf_counter()
-            meeting[setup.tag] = run_meeting(setup, config, out, rng)
+            meeting[setup.tag] = write_meeting(setup, *meeting_results(setup, config, rng), out)
             clock("meeting", begin)
         if "operators" in args.sections:
             begin = time.perf_counter()
-            operators[setup.tag] = run_operators(setup, config, out)
+            operators[setup.tag] = write_operators(setup, config, operators_frame(setup, config), out)
             clock("operators", begin)
         if "evaluation" in args.sections:
             begin = time.perf_counter()
@@ -212,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         results["diagnostics"] = diagnostics
     if "lemma2" in args.sections:
         begin = time.perf_counter()
-        results["lemma2"] = run_lemma2(setups, diagnostics, out)
+        results["lemma2"] = write_lemma2(setups, *lemma2_results(setups, diagnostics), out)
         clock("lemma2", begin)
     for key, value in (("meeting", meeting), ("operators", operators), ("evaluation", evaluation)):
         if value:

@@ -1,6 +1,6 @@
 """
-The experiments of the tabular lab. Each section computes its numbers, writes a CSV and a PNG
-and returns a dictionary of results for the Markdown summary (:mod:`sb3_t4.tabular.report`).
+The experiments of the tabular lab. Each section computes its numbers here and writes nothing: its CSV, its figure
+and its part of the Markdown summary are written by :mod:`sb3_t4.tabular.report` (``write_<section>``).
 
 Sections:
 
@@ -46,22 +46,18 @@ __all__ = [
     "EnvSetup",
     "LabConfig",
     "build_env",
+    "diagnostics_results",
     "evaluation_checkpoints",
     "evaluation_frame",
-    "pyplot",
-    "run_diagnostics",
-    "run_lemma2",
-    "run_meeting",
-    "run_operators",
+    "lemma2_results",
+    "meeting_results",
+    "operators_frame",
 ]
 
 #: Epsilon behind Eq. (42): ``||P^t - mu|| <~ E[T] / t <= 1 / (2e)`` gives ``t = 2e E[T]``.
 EPS_EQ42 = 1.0 / (2.0 * math.e)
 #: The customary threshold of the mixing time.
 EPS_QUARTER = 0.25
-#: Plot floors of the log-scale panels (exact zeros occur: nilpotent operators, unbiased fixed points).
-FLOOR_MODULUS = 1e-3
-FLOOR_ERROR = 1e-16
 
 
 @dataclass
@@ -155,94 +151,25 @@ def build_env(spec: str, config: LabConfig) -> EnvSetup:
     return EnvSetup(env_tag(spec), mdp, config.gamma, q_star, behaviour, target, q_pi(mdp, target, config.gamma))
 
 
-def pyplot() -> Any:
-    """``matplotlib.pyplot`` on the Agg backend (files only, no display)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _grid_values(mdp: FiniteMDP, values: np.ndarray) -> np.ndarray:
-    """Place per-live-state values on the environment's grid (NaN on terminal cells)."""
-    assert mdp.grid_shape is not None
-    grid = np.full(mdp.grid_shape[0] * mdp.grid_shape[1], np.nan)
-    grid[mdp.env_states] = values
-    return grid.reshape(mdp.grid_shape)
-
-
-def _fmt(x: float) -> str:
-    return "inf" if math.isinf(x) else f"{x:g}"
-
-
 # --------------------------------------------------------------------------------------
 # 1. Diagnostics (Figure 3a)
 # --------------------------------------------------------------------------------------
 
 
-def run_diagnostics(setup: EnvSetup, config: LabConfig, out: Path) -> dict[str, Any]:
-    """``d(s)``, ``rho(s, s')`` and the proxies for the main pair; writes ``{tag}_state_tv.csv``,
-    ``{tag}_overlap.csv`` and ``{tag}_fig3a.png``."""
+def diagnostics_results(setup: EnvSetup) -> dict[str, Any]:
+    """
+    ``d(s)`` (Eq. 7), ``rho(s, s')``, the action-level TV (Eq. 50) and the behaviour's expectation of each proxy (Eq. 16
+    and the coupling proxy) for the main pair, with the summaries the report quotes.
+
+    :return: the summaries, and the arrays ``d``, ``rho``, ``action_tv``, ``paper``, ``coupling``; written, with the
+        figure, by :func:`sb3_t4.tabular.report.write_diagnostics`
+    """
     mdp, beta, pi = setup.mdp, setup.behaviour, setup.target
     d = state_tv(mdp, beta, pi)
     rho = overlap_matrix(mdp, beta, pi)
     tv_a = action_tv(beta, pi)
     paper = expected_disagreement(beta, pi, "paper")
     coupling = expected_disagreement(beta, pi, "coupling")
-    frame = pd.DataFrame(
-        {
-            "state": np.arange(mdp.n_states),
-            "env_state": mdp.env_states,
-            "d_eq7": d,
-            "action_tv_eq50": tv_a,
-            "paper_proxy_mean_eq16": paper,
-            "coupling_proxy_mean": coupling,
-        }
-    )
-    frame.to_csv(out / f"{setup.tag}_state_tv.csv", index=False, float_format="%.6g")
-    pd.DataFrame(rho, index=mdp.env_states, columns=mdp.env_states).to_csv(
-        out / f"{setup.tag}_overlap.csv", float_format="%.6g"
-    )
-
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    ax = axes[0]
-    if mdp.grid_shape is not None:
-        image = ax.imshow(_grid_values(mdp, d), vmin=0, vmax=1, cmap="viridis")
-        for (r, c), value in np.ndenumerate(_grid_values(mdp, d)):
-            label, color = ("T", "k") if np.isnan(value) else (f"{value:.2f}", "w")
-            ax.text(c, r, label, ha="center", va="center", fontsize=6, color=color)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    else:
-        image = ax.imshow(d[None, :], vmin=0, vmax=1, cmap="viridis", aspect="auto")
-        ax.set_yticks([])
-        ax.set_xlabel("state")
-    fig.colorbar(image, ax=ax, fraction=0.046)
-    ax.set_title("d(s) = TV(P^beta(s,.), P^pi(s,.))")
-    ax = axes[1]
-    image = ax.imshow(rho, vmin=0, vmax=1, cmap="magma")
-    fig.colorbar(image, ax=ax, fraction=0.046)
-    ax.set_title("rho(s, s') = 1 - TV(P^beta(s,.), P^pi(s',.))")
-    ax.set_xlabel("target-chain state s'")
-    ax.set_ylabel("behaviour-chain state s")
-    ax = axes[2]
-    x = np.arange(mdp.n_states)
-    ax.plot(x, d, "o-", ms=3, label="exact p(s), Eq. 7")
-    ax.plot(x, tv_a, "s--", ms=3, label="action TV, Eq. 50")
-    ax.plot(x, paper, "^-", ms=3, label="E_beta[paper proxy], Eq. 16")
-    ax.plot(x, coupling, "x:", ms=4, label="E_beta[coupling proxy]")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel("state")
-    ax.set_title("disagreement per state")
-    ax.legend(fontsize=7)
-    fig.suptitle(f"{mdp.name}: beta = {config.behaviour}, pi = {config.target}")
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_fig3a.png", dpi=90)
-    plt.close(fig)
-
     off = ~np.eye(mdp.n_states, dtype=bool)
     tol = 1e-12
     return {
@@ -261,6 +188,9 @@ def run_diagnostics(setup: EnvSetup, config: LabConfig, out: Path) -> dict[str, 
         "paper_overshoot_mean": float((paper - d).mean()),
         "d": d,
         "rho": rho,
+        "action_tv": tv_a,
+        "paper": paper,
+        "coupling": coupling,
     }
 
 
@@ -272,12 +202,20 @@ def run_diagnostics(setup: EnvSetup, config: LabConfig, out: Path) -> dict[str, 
 LEMMA2_PAIRS = [(0.1, 0.1), (0.3, 0.2), (0.5, 0.3), (0.5, 0.05), (0.8, 0.1), (0.2, 0.6)]
 
 
-def run_lemma2(
-    setups: list[EnvSetup], diagnostics: dict[str, dict[str, Any]], out: Path, horizon: int = 100
-) -> dict[str, Any]:
-    """Lemma 2's right-hand side for illustrative and measured ``(d, rho)``, and the exact left-hand side
-    of the measured pairs; writes ``lemma2.csv`` and ``fig3b_lemma2.png``."""
-    t = np.arange(1, horizon + 1)
+def lemma2_results(
+    setups: list[EnvSetup], diagnostics: dict[str, dict[str, Any]], t_max: int = 100
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """
+    Lemma 2's right-hand side for the illustrative pairs (:data:`LEMMA2_PAIRS`, with ``E[A_1]`` 1 and ``d``) and for
+    the measured ``(d, rho)`` of each setup, against the exact left-hand side of the coupled chains, for
+    ``t = 1 .. t_max``.
+
+    :param diagnostics: :func:`diagnostics_results` by setup tag
+    :return: one row per source, pair and ``t`` (columns ``source``, ``d``, ``rho``, ``E[A_1]``, ``t``, ``rhs``,
+        ``lhs``), and the measured summaries by tag; written, with the figure, by
+        :func:`sb3_t4.tabular.report.write_lemma2`
+    """
+    t = np.arange(1, t_max + 1)
     rows = []
     for d, rho in LEMMA2_PAIRS:
         for first in (1.0, d):
@@ -291,7 +229,7 @@ def run_lemma2(
         diag = diagnostics[setup.tag]
         constants = lemma2_constants(diag["d"], diag["rho"])
         chains = CoupledChains.from_mdp(setup.mdp, setup.behaviour, setup.target)
-        curve = chains.disagreement_curve(setup.mdp.initial, horizon)
+        curve = chains.disagreement_curve(setup.mdp.initial, t_max)
         lhs = np.cumsum(curve) / t
         first = float(curve[0])
         rhs = lemma2_rhs(t, constants["d"], constants["rho"], first)
@@ -311,33 +249,7 @@ def run_lemma2(
             "rhs_final": float(rhs[-1]),
             "pi_curve": curve,
         }
-    pd.DataFrame(rows).to_csv(out / "lemma2.csv", index=False, float_format="%.6g")
-
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for i, (d, rho) in enumerate(LEMMA2_PAIRS):
-        color = colors[i % len(colors)]
-        axes[0].plot(t, lemma2_rhs(t, d, rho, 1.0), color=color, label=f"d={d}, rho={rho}")
-        axes[0].plot(t, lemma2_rhs(t, d, rho, d), color=color, ls=":")
-    axes[0].set_xlabel("t")
-    axes[0].set_ylabel("RHS of Eq. (12)")
-    axes[0].set_title("Lemma 2 bound (solid: E[A_1]=1, dotted: E[A_1]=d)")
-    axes[0].legend(fontsize=7)
-    for i, setup in enumerate(setups):
-        m = measured[setup.tag]
-        color = colors[i % len(colors)]
-        frame = [r for r in rows if r["source"] == setup.tag]
-        axes[1].plot(t, [r["rhs"] for r in frame], color=color, label=f"{setup.tag}: RHS (d={m['d']:.2f}, rho={m['rho']:.2f})")
-        axes[1].plot(t, [r["lhs"] for r in frame], color=color, ls="--", label=f"{setup.tag}: exact (1/t) sum E[A_k]")
-    axes[1].set_xlabel("t")
-    axes[1].set_ylim(-0.02, 1.05)
-    axes[1].set_title("measured (d, rho): bound vs exact coupled chains")
-    axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "fig3b_lemma2.png", dpi=90)
-    plt.close(fig)
-    return measured
+    return pd.DataFrame(rows), measured
 
 
 # --------------------------------------------------------------------------------------
@@ -345,9 +257,16 @@ def run_lemma2(
 # --------------------------------------------------------------------------------------
 
 
-def run_meeting(setup: EnvSetup, config: LabConfig, out: Path, rng: np.random.Generator) -> list[dict[str, Any]]:
-    """Meeting times (exact and simulated), ``tau_mix`` and Eq. (42)-(43) for every pair of ``config.pairs``;
-    writes ``{tag}_meeting.csv`` and ``{tag}_meeting.png``."""
+def meeting_results(
+    setup: EnvSetup, config: LabConfig, rng: np.random.Generator
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """
+    Meeting times (exact and simulated), ``tau_mix`` and Eq. (42)-(43) for every pair of ``config.pairs``.
+
+    :return: one row per pair, and what the figure shows of the main pair (the first one when it is not among them):
+        ``pair``, its ``simulated`` meeting times, the ``curve`` ``max_s TV(P_beta^t(s, .), mu_beta)``, ``ET``,
+        ``ET_max`` and ``tau``; written by :func:`sb3_t4.tabular.report.write_meeting`
+    """
     mdp = setup.mdp
     rows: list[dict[str, Any]] = []
     plot_data: dict[str, Any] = {}
@@ -418,33 +337,7 @@ def run_meeting(setup: EnvSetup, config: LabConfig, out: Path, rng: np.random.Ge
                 "ET_max": max_exact,
                 "tau": tau,
             }
-    pd.DataFrame(rows).to_csv(out / f"{setup.tag}_meeting.csv", index=False, float_format="%.6g")
-
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    sim = plot_data["simulated"]
-    axes[0].hist(sim, bins=min(60, max(10, int(sim.max()))), color="C0", alpha=0.8)
-    axes[0].axvline(plot_data["ET"], color="k", ls="--", label=f"exact E[T] = {plot_data['ET']:.2f}")
-    axes[0].set_yscale("log")
-    axes[0].set_xlabel("meeting time T (both chains from S_0 ~ P_0)")
-    axes[0].set_title(f"simulated meeting times, {plot_data['pair']}")
-    axes[0].legend(fontsize=8)
-    curve = plot_data["curve"]
-    axes[1].plot(np.arange(curve.size), curve, label="max_s TV(P_beta^t(s,.), mu_beta)")
-    axes[1].axhline(EPS_EQ42, color="C1", ls=":", label="eps = 1/(2e)")
-    axes[1].axhline(EPS_QUARTER, color="C2", ls=":", label="eps = 1/4")
-    axes[1].axvline(2 * math.e * plot_data["ET"], color="k", ls="--", label="2e E[T] (from P_0)")
-    axes[1].axvline(2 * math.e * plot_data["ET_max"], color="gray", ls="--", label="2e max_s E[T|s]")
-    axes[1].set_xlabel("t")
-    axes[1].set_title(
-        f"mixing of P^beta: tau_mix = {_fmt(plot_data['tau'][EPS_EQ42])} (1/(2e)), {_fmt(plot_data['tau'][EPS_QUARTER])} (1/4)"
-    )
-    axes[1].legend(fontsize=7)
-    fig.suptitle(setup.mdp.name)
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_meeting.png", dpi=90)
-    plt.close(fig)
-    return rows
+    return rows, plot_data
 
 
 # --------------------------------------------------------------------------------------
@@ -483,9 +376,14 @@ def _spectrum(matrix: np.ndarray) -> dict[str, float]:
     }
 
 
-def run_operators(setup: EnvSetup, config: LabConfig, out: Path) -> pd.DataFrame:
-    """Fixed points, sup-norm moduli, spectral radii and Theorem 1 over the grid of pairs, discounts,
-    trace decays and caps; writes ``{tag}_operators.csv`` and ``{tag}_contraction.png``."""
+def operators_frame(setup: EnvSetup, config: LabConfig) -> pd.DataFrame:
+    """
+    Fixed points, sup-norm moduli, spectral radii and Theorem 1 of the exact expected operators over the grid of
+    pairs, discounts, trace decays and cap lengths.
+
+    :return: one row per pair, operator, ``gamma``, ``lambda`` and cap length (column ``cap``); written, with its
+        figure, by :func:`sb3_t4.tabular.report.write_operators`
+    """
     mdp = setup.mdp
     rows = []
     gammas = sorted(set(config.grid_gammas) | {setup.gamma})
@@ -540,47 +438,7 @@ def run_operators(setup: EnvSetup, config: LabConfig, out: Path) -> pd.DataFrame
                             row.update({"xi": xi[disagreement or "paper"], **bound})
                             row["eta_bound_holds"] = bool(op.sup_modulus <= bound["eta"] + 1e-12)
                         rows.append(row)
-    frame = pd.DataFrame(rows)
-    frame.to_csv(out / f"{setup.tag}_operators.csv", index=False, float_format="%.6g")
-
-    plt = pyplot()
-    main_pair = f"{config.behaviour} -> {config.target}"
-    panel_gammas = sorted({setup.gamma, 0.99})
-    fig, axes = plt.subplots(1, len(panel_gammas), figsize=(6.5 * len(panel_gammas), 4.2), squeeze=False)
-    caps = [c for c in config.grid_caps]
-    positions = np.arange(len(caps))
-    for ax, gamma in zip(axes[0], panel_gammas, strict=True):
-        sub = frame[(frame["pair"] == main_pair) & (frame["gamma"] == gamma)]
-        for i, label in enumerate(["nstep", "pql", "retrace", "t4[paper]", "t4[coupling]"]):
-            part = sub[(sub["operator"] == label) & ((sub["lambda"] == config.lambda_) | sub["lambda"].isna())]
-            if part.empty:
-                continue
-            part = part.set_index("cap").reindex(caps)
-            ax.plot(positions, np.maximum(part["sup_modulus"], FLOOR_MODULUS), "o-", color=f"C{i}", label=f"{label} ||M||_inf")
-            ax.plot(positions, np.maximum(part["spectral_radius"], FLOOR_MODULUS), "x:", color=f"C{i}")
-        ax.axhline(1.0, color="k", lw=0.8)
-        ax.axhline(gamma, color="gray", ls="--", lw=0.8, label="gamma (one-step)")
-        t4_rows = sub[(sub["operator"] == "t4[paper]") & (sub["lambda"] == config.lambda_)]
-        if not t4_rows.empty:
-            eta = float(t4_rows["eta"].iloc[0])
-            status = "conditions hold" if bool(t4_rows["conditions_hold"].iloc[0]) else "conditions fail"
-            eta_text = _fmt(round(eta, 3)) if math.isfinite(eta) else "inf"
-            title_eta = f"eta(paper xi={float(t4_rows['xi'].iloc[0]):.2f}) = {eta_text} ({status})"
-            if math.isfinite(eta) and eta < 10:
-                ax.axhline(eta, color="C3", ls="-.", lw=0.8, label="Theorem 1 eta (paper proxy)")
-        else:
-            title_eta = ""
-        ax.set_yscale("log")
-        ax.set_xticks(positions)
-        ax.set_xticklabels([_fmt(c) for c in caps])
-        ax.set_xlabel(f"cap length K (x, dotted: spectral radius; values floored at {FLOOR_MODULUS:g})")
-        ax.set_title(f"gamma={gamma:g}, lambda={config.lambda_:g}: {title_eta}", fontsize=9)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"{mdp.name}: sup-norm modulus of the exact expected operators, {main_pair}")
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_contraction.png", dpi=90)
-    plt.close(fig)
-    return frame
+    return pd.DataFrame(rows)
 
 
 # --------------------------------------------------------------------------------------

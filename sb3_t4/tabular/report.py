@@ -1,5 +1,6 @@
 """
-The Markdown summary of a run of the tabular lab. Every statement about a result is computed
+What a run of the tabular lab writes: each section's CSV and figure (``write_<section>``, from the numbers
+:mod:`sb3_t4.tabular.experiments` computes) and the Markdown summary. Every statement about a result is computed
 from the numbers of that run.
 """
 
@@ -17,15 +18,52 @@ import pandas as pd
 from sb3_t4.operators import discount_horizon
 from sb3_t4.reporting import cpu_model, markdown_table, produced_by
 from sb3_t4.tabular.experiments import (
+    EPS_EQ42,
+    EPS_QUARTER,
     EVALUATION_OPERATORS,
-    FLOOR_ERROR,
+    LEMMA2_PAIRS,
     EnvSetup,
     LabConfig,
     evaluation_checkpoints,
-    pyplot,
 )
+from sb3_t4.tabular.mdp import FiniteMDP
 
-__all__ = ["environment_lines", "write_evaluation", "write_summary"]
+__all__ = [
+    "environment_lines",
+    "pyplot",
+    "write_diagnostics",
+    "write_evaluation",
+    "write_lemma2",
+    "write_meeting",
+    "write_operators",
+    "write_summary",
+]
+
+#: Plot floors of the log-scale panels (exact zeros occur: nilpotent operators, unbiased fixed points).
+FLOOR_MODULUS = 1e-3
+FLOOR_ERROR = 1e-16
+
+
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg backend (files only, no display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _grid_values(mdp: FiniteMDP, values: np.ndarray) -> np.ndarray:
+    """Place per-live-state values on the environment's grid (NaN on terminal cells)."""
+    assert mdp.grid_shape is not None
+    grid = np.full(mdp.grid_shape[0] * mdp.grid_shape[1], np.nan)
+    grid[mdp.env_states] = values
+    return grid.reshape(mdp.grid_shape)
+
+
+def _fmt(x: float) -> str:
+    return "inf" if math.isinf(x) else f"{x:g}"
 
 
 def _n(x: Any, digits: int = 3) -> str:
@@ -162,7 +200,7 @@ def _section_diagnostics(setups: list[EnvSetup], diagnostics: dict[str, dict[str
     ]
 
 
-def _section_lemma2(setups: list[EnvSetup], lemma2: dict[str, dict[str, Any]], horizon: int = 100) -> list[str]:
+def _section_lemma2(setups: list[EnvSetup], lemma2: dict[str, dict[str, Any]], t_max: int = 100) -> list[str]:
     rows = []
     sentences = []
     for s in setups:
@@ -184,13 +222,13 @@ def _section_lemma2(setups: list[EnvSetup], lemma2: dict[str, dict[str, Any]], h
             why = "rho = 0: some pairs of states cannot reach a common state in one step" if m["rho"] <= 0 else "rho >= 1 - d"
             sentences.append(
                 f"- {s.mdp.name}: Assumption 1 fails ({why}); the bound then tends to d/(rho+d) = {_n(m['limit'])} and says "
-                f"nothing about meeting. It still holds numerically (largest LHS - RHS over t <= {horizon}: "
+                f"nothing about meeting. It still holds numerically (largest LHS - RHS over t <= {t_max}: "
                 f"{_n(m['max_gap'])})."
             )
         else:
             sentences.append(
                 f"- {s.mdp.name}: the assumption holds (d = {_n(m['d'])}, rho = {_n(m['rho'])}) and the bound holds at every "
-                f"t <= {horizon} (largest LHS - RHS: {_n(m['max_gap'])}); at t = {horizon} the exact time average is "
+                f"t <= {t_max} (largest LHS - RHS: {_n(m['max_gap'])}); at t = {t_max} the exact time average is "
                 f"{_n(m['lhs_final'])} against a bound of {_n(m['rhs_final'])}."
             )
     return [
@@ -198,7 +236,7 @@ def _section_lemma2(setups: list[EnvSetup], lemma2: dict[str, dict[str, Any]], h
         "",
         "Measured constants: d = max_s d(s), rho = min over s != s' of rho(s, s'); E[A_1] and the left-hand side "
         f"(1/t) sum_(k<=t) P(S_k^beta != S_k^pi) are exact, from the pair chain of Eq. (27) started at (S_0, S_0), S_0 ~ P_0. "
-        f"Values at t = {horizon}:",
+        f"Values at t = {t_max}:",
         "",
         _table(
             ["MDP", "d", "rho", "E[A_1]", "0<rho<1-d", "limit d/(rho+d)", "exact LHS", "RHS", "LHS <= RHS for all t"], rows
@@ -741,5 +779,185 @@ def write_evaluation(setup: EnvSetup, config: LabConfig, frame: pd.DataFrame, ou
     )
     fig.tight_layout()
     fig.savefig(out / f"{setup.tag}_bias_variance.png", dpi=90)
+    plt.close(fig)
+    return frame
+
+
+def write_diagnostics(setup: EnvSetup, config: LabConfig, results: dict[str, Any], out: Path) -> dict[str, Any]:
+    """
+    Write the diagnostics (:func:`~sb3_t4.tabular.experiments.diagnostics_results`) as ``{tag}_state_tv.csv`` and
+    ``{tag}_overlap.csv``, and their figure ``{tag}_fig3a.png`` (Figure 3a); return ``results``.
+    """
+    mdp = setup.mdp
+    d, rho, tv_a = results["d"], results["rho"], results["action_tv"]
+    paper, coupling = results["paper"], results["coupling"]
+    frame = pd.DataFrame(
+        {
+            "state": np.arange(mdp.n_states),
+            "env_state": mdp.env_states,
+            "d_eq7": d,
+            "action_tv_eq50": tv_a,
+            "paper_proxy_mean_eq16": paper,
+            "coupling_proxy_mean": coupling,
+        }
+    )
+    frame.to_csv(out / f"{setup.tag}_state_tv.csv", index=False, float_format="%.6g")
+    pd.DataFrame(rho, index=mdp.env_states, columns=mdp.env_states).to_csv(
+        out / f"{setup.tag}_overlap.csv", float_format="%.6g"
+    )
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax = axes[0]
+    if mdp.grid_shape is not None:
+        image = ax.imshow(_grid_values(mdp, d), vmin=0, vmax=1, cmap="viridis")
+        for (r, c), value in np.ndenumerate(_grid_values(mdp, d)):
+            label, color = ("T", "k") if np.isnan(value) else (f"{value:.2f}", "w")
+            ax.text(c, r, label, ha="center", va="center", fontsize=6, color=color)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    else:
+        image = ax.imshow(d[None, :], vmin=0, vmax=1, cmap="viridis", aspect="auto")
+        ax.set_yticks([])
+        ax.set_xlabel("state")
+    fig.colorbar(image, ax=ax, fraction=0.046)
+    ax.set_title("d(s) = TV(P^beta(s,.), P^pi(s,.))")
+    ax = axes[1]
+    image = ax.imshow(rho, vmin=0, vmax=1, cmap="magma")
+    fig.colorbar(image, ax=ax, fraction=0.046)
+    ax.set_title("rho(s, s') = 1 - TV(P^beta(s,.), P^pi(s',.))")
+    ax.set_xlabel("target-chain state s'")
+    ax.set_ylabel("behaviour-chain state s")
+    ax = axes[2]
+    x = np.arange(mdp.n_states)
+    ax.plot(x, d, "o-", ms=3, label="exact p(s), Eq. 7")
+    ax.plot(x, tv_a, "s--", ms=3, label="action TV, Eq. 50")
+    ax.plot(x, paper, "^-", ms=3, label="E_beta[paper proxy], Eq. 16")
+    ax.plot(x, coupling, "x:", ms=4, label="E_beta[coupling proxy]")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("state")
+    ax.set_title("disagreement per state")
+    ax.legend(fontsize=7)
+    fig.suptitle(f"{mdp.name}: beta = {config.behaviour}, pi = {config.target}")
+    fig.tight_layout()
+    fig.savefig(out / f"{setup.tag}_fig3a.png", dpi=90)
+    plt.close(fig)
+    return results
+
+
+def write_lemma2(setups: list[EnvSetup], frame: pd.DataFrame, measured: dict[str, Any], out: Path) -> dict[str, Any]:
+    """
+    Write Lemma 2's curves (:func:`~sb3_t4.tabular.experiments.lemma2_results`) as ``lemma2.csv`` and their figure
+    ``fig3b_lemma2.png`` (Figure 3b); return ``measured``.
+    """
+    frame.to_csv(out / "lemma2.csv", index=False, float_format="%.6g")
+    illustrative = frame[frame["source"] == "illustrative"]
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (d, rho) in enumerate(LEMMA2_PAIRS):
+        color = colors[i % len(colors)]
+        pair = illustrative[(illustrative["d"] == d) & (illustrative["rho"] == rho)]
+        solid, dotted = pair[pair["E[A_1]"] == 1.0], pair[pair["E[A_1]"] == d]
+        axes[0].plot(solid["t"], solid["rhs"], color=color, label=f"d={d}, rho={rho}")
+        axes[0].plot(dotted["t"], dotted["rhs"], color=color, ls=":")
+    axes[0].set_xlabel("t")
+    axes[0].set_ylabel("RHS of Eq. (12)")
+    axes[0].set_title("Lemma 2 bound (solid: E[A_1]=1, dotted: E[A_1]=d)")
+    axes[0].legend(fontsize=7)
+    for i, setup in enumerate(setups):
+        m = measured[setup.tag]
+        color = colors[i % len(colors)]
+        part = frame[frame["source"] == setup.tag]
+        axes[1].plot(part["t"], part["rhs"], color=color, label=f"{setup.tag}: RHS (d={m['d']:.2f}, rho={m['rho']:.2f})")
+        axes[1].plot(part["t"], part["lhs"], color=color, ls="--", label=f"{setup.tag}: exact (1/t) sum E[A_k]")
+    axes[1].set_xlabel("t")
+    axes[1].set_ylim(-0.02, 1.05)
+    axes[1].set_title("measured (d, rho): bound vs exact coupled chains")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "fig3b_lemma2.png", dpi=90)
+    plt.close(fig)
+    return measured
+
+
+def write_meeting(setup: EnvSetup, rows: list[dict[str, Any]], plot_data: dict[str, Any], out: Path) -> list[dict[str, Any]]:
+    """
+    Write the meeting times (:func:`~sb3_t4.tabular.experiments.meeting_results`) as ``{tag}_meeting.csv`` and their
+    figure ``{tag}_meeting.png``; return ``rows``.
+    """
+    pd.DataFrame(rows).to_csv(out / f"{setup.tag}_meeting.csv", index=False, float_format="%.6g")
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    sim = plot_data["simulated"]
+    axes[0].hist(sim, bins=min(60, max(10, int(sim.max()))), color="C0", alpha=0.8)
+    axes[0].axvline(plot_data["ET"], color="k", ls="--", label=f"exact E[T] = {plot_data['ET']:.2f}")
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("meeting time T (both chains from S_0 ~ P_0)")
+    axes[0].set_title(f"simulated meeting times, {plot_data['pair']}")
+    axes[0].legend(fontsize=8)
+    curve = plot_data["curve"]
+    axes[1].plot(np.arange(curve.size), curve, label="max_s TV(P_beta^t(s,.), mu_beta)")
+    axes[1].axhline(EPS_EQ42, color="C1", ls=":", label="eps = 1/(2e)")
+    axes[1].axhline(EPS_QUARTER, color="C2", ls=":", label="eps = 1/4")
+    axes[1].axvline(2 * math.e * plot_data["ET"], color="k", ls="--", label="2e E[T] (from P_0)")
+    axes[1].axvline(2 * math.e * plot_data["ET_max"], color="gray", ls="--", label="2e max_s E[T|s]")
+    axes[1].set_xlabel("t")
+    axes[1].set_title(
+        f"mixing of P^beta: tau_mix = {_fmt(plot_data['tau'][EPS_EQ42])} (1/(2e)), {_fmt(plot_data['tau'][EPS_QUARTER])} (1/4)"
+    )
+    axes[1].legend(fontsize=7)
+    fig.suptitle(setup.mdp.name)
+    fig.tight_layout()
+    fig.savefig(out / f"{setup.tag}_meeting.png", dpi=90)
+    plt.close(fig)
+    return rows
+
+
+def write_operators(setup: EnvSetup, config: LabConfig, frame: pd.DataFrame, out: Path) -> pd.DataFrame:
+    """
+    Write the exact operators (:func:`~sb3_t4.tabular.experiments.operators_frame`) as ``{tag}_operators.csv`` and
+    their figure ``{tag}_contraction.png``; return ``frame``.
+    """
+    mdp = setup.mdp
+    frame.to_csv(out / f"{setup.tag}_operators.csv", index=False, float_format="%.6g")
+
+    plt = pyplot()
+    main_pair = f"{config.behaviour} -> {config.target}"
+    panel_gammas = sorted({setup.gamma, 0.99})
+    fig, axes = plt.subplots(1, len(panel_gammas), figsize=(6.5 * len(panel_gammas), 4.2), squeeze=False)
+    caps = [c for c in config.grid_caps]
+    positions = np.arange(len(caps))
+    for ax, gamma in zip(axes[0], panel_gammas, strict=True):
+        sub = frame[(frame["pair"] == main_pair) & (frame["gamma"] == gamma)]
+        for i, label in enumerate(["nstep", "pql", "retrace", "t4[paper]", "t4[coupling]"]):
+            part = sub[(sub["operator"] == label) & ((sub["lambda"] == config.lambda_) | sub["lambda"].isna())]
+            if part.empty:
+                continue
+            part = part.set_index("cap").reindex(caps)
+            ax.plot(positions, np.maximum(part["sup_modulus"], FLOOR_MODULUS), "o-", color=f"C{i}", label=f"{label} ||M||_inf")
+            ax.plot(positions, np.maximum(part["spectral_radius"], FLOOR_MODULUS), "x:", color=f"C{i}")
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.axhline(gamma, color="gray", ls="--", lw=0.8, label="gamma (one-step)")
+        t4_rows = sub[(sub["operator"] == "t4[paper]") & (sub["lambda"] == config.lambda_)]
+        if not t4_rows.empty:
+            eta = float(t4_rows["eta"].iloc[0])
+            status = "conditions hold" if bool(t4_rows["conditions_hold"].iloc[0]) else "conditions fail"
+            eta_text = _fmt(round(eta, 3)) if math.isfinite(eta) else "inf"
+            title_eta = f"eta(paper xi={float(t4_rows['xi'].iloc[0]):.2f}) = {eta_text} ({status})"
+            if math.isfinite(eta) and eta < 10:
+                ax.axhline(eta, color="C3", ls="-.", lw=0.8, label="Theorem 1 eta (paper proxy)")
+        else:
+            title_eta = ""
+        ax.set_yscale("log")
+        ax.set_xticks(positions)
+        ax.set_xticklabels([_fmt(c) for c in caps])
+        ax.set_xlabel(f"cap length K (x, dotted: spectral radius; values floored at {FLOOR_MODULUS:g})")
+        ax.set_title(f"gamma={gamma:g}, lambda={config.lambda_:g}: {title_eta}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{mdp.name}: sup-norm modulus of the exact expected operators, {main_pair}")
+    fig.tight_layout()
+    fig.savefig(out / f"{setup.tag}_contraction.png", dpi=90)
     plt.close(fig)
     return frame
