@@ -120,10 +120,8 @@ def _strip_code(text: str) -> str:
     return text.replace("`", "").replace("*", "")
 
 
-def render_report(text: str, ctx: Context) -> str:
-    """The Markdown ``text`` of ``ctx.source`` as its page shows it (module docstring)."""
-    folder = ctx.source.parent
-    lines = text.split("\n")
+def _in_code(lines: list[str]) -> list[bool]:
+    """Whether each line is a code fence or inside one."""
     code = [False] * len(lines)
     inside = False
     for i, line in enumerate(lines):
@@ -132,6 +130,14 @@ def render_report(text: str, ctx: Context) -> str:
             inside = not inside
         else:
             code[i] = inside
+    return code
+
+
+def render_report(text: str, ctx: Context) -> str:
+    """The Markdown ``text`` of ``ctx.source`` as its page shows it (module docstring)."""
+    folder = ctx.source.parent
+    lines = text.split("\n")
+    code = _in_code(lines)
 
     # the PNGs named, in order of their first mention
     pngs: dict[str, Path] = {}
