@@ -62,7 +62,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import sb3_t4
 from sb3_t4 import CrossQMultiStep
-from sb3_t4.reporting import cpu_model
+from sb3_t4.reporting import cpu_model, write_marked_section
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from target_trace import OpCounter
@@ -423,15 +423,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def write_section(path: Path, tables: str, append: bool = False) -> None:
     """``tables`` as the CrossQ section of ``path`` (between :data:`BEGIN` and :data:`END`), or added to it."""
-    previous = path.read_text() if path.exists() else ""
-    if BEGIN in previous and END in previous:
-        head, rest = previous.split(BEGIN, 1)
-        old, tail = rest.split(END, 1)
-        body = old.strip("\n") + "\n\n" + tables if append else f"{TITLE}\n\n{tables}"
-    else:
-        head, tail = previous.rstrip("\n") + "\n\n", "\n"
-        body = f"{TITLE}\n\n{tables}"
-    path.write_text(f"{head}{BEGIN}\n\n{body.strip(chr(10))}\n\n{END}{tail}")
+    write_marked_section(path, (BEGIN, END), TITLE, tables, append=append)
 
 
 if __name__ == "__main__":

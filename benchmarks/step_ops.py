@@ -51,6 +51,7 @@ import speed
 from target_trace import OpCounter
 
 import sb3_t4
+from sb3_t4.reporting import write_marked_section
 
 BEGIN, END = "<!-- step_ops: begin -->", "<!-- step_ops: end -->"
 TITLE = "## Torch ops per gradient step, and the chunked goals at K = 5 (SAC, TD3)"
@@ -215,15 +216,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def write_section(path: Path, tables: str, append: bool = False) -> None:
     """``tables`` as this script's section of ``path`` (between :data:`BEGIN` and :data:`END`), or added to it."""
-    previous = path.read_text() if path.exists() else ""
-    if BEGIN in previous and END in previous:
-        head, rest = previous.split(BEGIN, 1)
-        old, tail = rest.split(END, 1)
-        body = old.strip("\n") + "\n\n" + tables if append else f"{TITLE}\n\n{tables}"
-    else:
-        head, tail = previous.rstrip("\n") + "\n\n", "\n"
-        body = f"{TITLE}\n\n{tables}"
-    path.write_text(f"{head}{BEGIN}\n\n{body.strip(chr(10))}\n\n{END}{tail}")
+    write_marked_section(path, (BEGIN, END), TITLE, tables, append=append)
 
 
 if __name__ == "__main__":

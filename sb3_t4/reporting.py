@@ -1,5 +1,6 @@
 """
-What every report of the project stamps on its figures and tables: package versions, the hardware, Markdown tables.
+What every report of the project stamps on its figures and tables: package versions, the hardware, Markdown tables;
+and the section of a shared report that one script owns.
 
 Standard library only (the packages are looked up, not imported), so any layer may use it: the experiments runner and
 analysis, the tabular lab and the benchmark scripts.
@@ -11,9 +12,20 @@ import os
 import platform
 from collections.abc import Iterable, Sequence
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
-__all__ = ["PACKAGES", "cpu_model", "hardware", "markdown_table", "memory_gib", "produced_by", "version_line", "versions"]
+__all__ = [
+    "PACKAGES",
+    "cpu_model",
+    "hardware",
+    "markdown_table",
+    "memory_gib",
+    "produced_by",
+    "version_line",
+    "versions",
+    "write_marked_section",
+]
 
 #: Packages whose versions a benchmark records (those installed; distribution names).
 PACKAGES = (
@@ -94,3 +106,21 @@ def markdown_table(header: Sequence[Any], rows: Iterable[Sequence[Any]], align: 
 def produced_by(title: str, command: str) -> list[str]:
     """The opening lines of a Markdown report: its title and the command that wrote it, in a code block."""
     return [f"# {title}", "", "Produced by", "", "```", command, "```", ""]
+
+
+def write_marked_section(path: Path, markers: tuple[str, str], title: str, tables: str, append: bool = False) -> None:
+    """
+    ``tables`` under ``title`` as the section of ``path`` between the ``markers`` (begin, end), which one script owns
+    in a report that others write too; with ``append``, added after the section's tables instead. Every byte outside
+    the markers stays as it was; a file without them gets the section at its end.
+    """
+    begin, end = markers
+    previous = path.read_text() if path.exists() else ""
+    if begin in previous and end in previous:
+        head, rest = previous.split(begin, 1)
+        old, tail = rest.split(end, 1)
+        body = old.strip("\n") + "\n\n" + tables if append else f"{title}\n\n{tables}"
+    else:
+        head, tail = previous.rstrip("\n") + "\n\n", "\n"
+        body = f"{title}\n\n{tables}"
+    path.write_text(f"{head}{begin}\n\n{body.strip(chr(10))}\n\n{end}{tail}")
