@@ -223,9 +223,7 @@ def test_packaged_yaml_has_the_papers_values(algo):
 def test_discrete_yaml_is_the_zoos_plus_the_trace_parameters(algo):
     """Every entry of ``dqn_*.yml``/``qrdqn_*.yml`` is the zoo's own ``dqn.yml``/``qrdqn.yml`` one plus K=5 and lambda."""
     zoo_algo = ZOO_ALGOS[algo]
-    config = yaml.safe_load(hyperparams_path(algo).read_text())
-    zoo_path = Path(importlib.import_module("rl_zoo3").__file__).parent / "hyperparams" / f"{zoo_algo.backbone}.yml"
-    zoo_config = yaml.safe_load(zoo_path.read_text())
+    config, zoo_config = yaml.safe_load(hyperparams_path(algo).read_text()), zoo_yaml(zoo_algo.backbone)
     assert set(config) == {"atari", "default", *ATARI, *CLASSIC_CONTROL}
     for env_id, entry in config.items():
         zoo_entry = zoo_config["atari" if env_id in ATARI else env_id]
@@ -241,49 +239,52 @@ def test_discrete_yaml_is_the_zoos_plus_the_trace_parameters(algo):
         assert config[env_id]["env_wrapper"] == ["stable_baselines3.common.atari_wrappers.AtariWrapper"]
 
 
-@pytest.mark.parametrize("algo", TQC_ALGOS)
-def test_tqc_yaml_is_the_zoos_plus_the_trace_parameters(algo):
-    """Every entry of ``tqc_*.yml`` is the zoo's own ``tqc.yml`` one (its MuJoCo -v4 entries as -v5) plus K=5 and lambda."""
+def zoo_yaml(backbone: str) -> dict:
+    """RL Zoo's own ``hyperparams/<backbone>.yml``."""
+    return yaml.safe_load(
+        (Path(importlib.import_module("rl_zoo3").__file__).parent / "hyperparams" / f"{backbone}.yml").read_text()
+    )
+
+
+def check_zoos_entries_plus_trace(algo: str, mujoco: tuple[str, ...]) -> tuple[dict, dict]:
+    """
+    Every entry of ``algo``'s YAML is the zoo's own one of its backbone (the MuJoCo -v4 entries as -v5) plus the
+    operator, K = 5, lambda 0.7 and C = 1, without gSDE; T4's YAML shows its option where it would be set. Its entries
+    and the zoo's.
+    """
     zoo_algo = ZOO_ALGOS[algo]
     text = hyperparams_path(algo).read_text()
-    config = yaml.safe_load(text)
-    zoo_path = Path(importlib.import_module("rl_zoo3").__file__).parent / "hyperparams" / "tqc.yml"
-    zoo_config = yaml.safe_load(zoo_path.read_text())
-    mujoco = (*MUJOCO, "Swimmer-v5")
-    assert set(config) == {*mujoco, "Pendulum-v1", "LunarLanderContinuous-v3", "BipedalWalkerHardcore-v3", "default"}
+    config, zoo_config = yaml.safe_load(text), zoo_yaml(zoo_algo.backbone)
     for env_id, entry in config.items():
         zoo_entry = zoo_config[env_id.replace("-v5", "-v4") if env_id in mujoco else env_id]
         assert {key: value for key, value in entry.items() if key not in TRACE_KEYS} == zoo_entry, env_id
         assert (entry["operator"], entry["cap_length"], entry["lambda_"]) == (zoo_algo.operator, 5, 0.7), env_id
         assert entry["chunk_length"] == 1, env_id
         assert "operator_kwargs" not in entry and not entry.get("use_sde", False)
-    assert config["Hopper-v5"]["top_quantiles_to_drop_per_net"] == 5 and config["Swimmer-v5"]["gamma"] == 0.999
-    if zoo_algo.operator == "t4":  # T4's own option is shown where it would be set
+    if zoo_algo.operator == "t4":
         assert "# operator_kwargs: {disagreement: 'coupling'}" in text
+    return config, zoo_config
+
+
+@pytest.mark.parametrize("algo", TQC_ALGOS)
+def test_tqc_yaml_is_the_zoos_plus_the_trace_parameters(algo):
+    """Every entry of ``tqc_*.yml`` is the zoo's own ``tqc.yml`` one (its MuJoCo -v4 entries as -v5) plus K=5 and lambda."""
+    mujoco = (*MUJOCO, "Swimmer-v5")
+    config, _ = check_zoos_entries_plus_trace(algo, mujoco)
+    assert set(config) == {*mujoco, "Pendulum-v1", "LunarLanderContinuous-v3", "BipedalWalkerHardcore-v3", "default"}
+    assert config["Hopper-v5"]["top_quantiles_to_drop_per_net"] == 5 and config["Swimmer-v5"]["gamma"] == 0.999
 
 
 @pytest.mark.parametrize("algo", CROSSQ_ALGOS)
 def test_crossq_yaml_is_the_zoos_plus_the_trace_parameters(algo):
     """Every entry of ``crossq_*.yml`` is the zoo's own ``crossq.yml`` one (its MuJoCo -v4 entries as -v5), gSDE aside."""
-    zoo_algo = ZOO_ALGOS[algo]
-    text = hyperparams_path(algo).read_text()
-    config = yaml.safe_load(text)
-    zoo_path = Path(importlib.import_module("rl_zoo3").__file__).parent / "hyperparams" / "crossq.yml"
-    zoo_config = yaml.safe_load(zoo_path.read_text())
     mujoco = (*MUJOCO, "HumanoidStandup-v5", "Swimmer-v5")
+    config, zoo_config = check_zoos_entries_plus_trace(algo, mujoco)
     assert set(config) == {*mujoco, "Pendulum-v1", "LunarLanderContinuous-v3", "BipedalWalker-v3", "default"}
-    for env_id, entry in config.items():
-        zoo_entry = zoo_config[env_id.replace("-v5", "-v4") if env_id in mujoco else env_id]
-        assert {key: value for key, value in entry.items() if key not in TRACE_KEYS} == zoo_entry, env_id
-        assert (entry["operator"], entry["cap_length"], entry["lambda_"]) == (zoo_algo.operator, 5, 0.7), env_id
-        assert entry["chunk_length"] == 1, env_id
-        assert "operator_kwargs" not in entry and not entry.get("use_sde", False)
     left_out = {env_id for env_id, entry in zoo_config.items() if env_id.replace("-v4", "-v5") not in config}
     assert left_out and all(zoo_config[env_id].get("use_sde") for env_id in left_out)  # only gSDE's entries
     walker = config["Walker2d-v5"]
     assert walker["policy_kwargs"] == "dict(net_arch=dict(pi=[256, 256], qf=[2048, 2048]))" and walker["policy_delay"] == 3
-    if zoo_algo.operator == "t4":  # T4's own option is shown where it would be set
-        assert "# operator_kwargs: {disagreement: 'coupling'}" in text
 
 
 def test_yaml_lookup_defaults_to_the_package_and_conf_wins(tmp_path):
