@@ -360,8 +360,8 @@ class _TraceFields(NamedTuple):
 
 class Traces(_TraceFields):
     """
-    Trace coefficients ``c`` ``[B, K]`` (:attr:`coefs`) and, for T4, the disagreement probabilities ``p`` ``[B, K]``
-    (:attr:`disagreement_probs`, ``None`` for the other operators). ``disagreement=``, the keyword of ``p`` until
+    Trace coefficients ``c`` ``[B, K]`` (``coefs``) and, for T4, the disagreement probabilities ``p`` ``[B, K]``
+    (``disagreement_probs``, ``None`` for the other operators). ``disagreement=``, the keyword of ``p`` until
     sb3_t4 0.3.0, still works, with a ``DeprecationWarning``.
     """
 
@@ -379,7 +379,7 @@ class Traces(_TraceFields):
 
     @property
     def disagreement(self) -> th.Tensor | None:
-        """``p`` under its name until sb3_t4 0.3.0 (deprecated: :attr:`disagreement_probs`)."""
+        """``p`` under its name until sb3_t4 0.3.0 (deprecated: ``disagreement_probs``)."""
         _warn_disagreement_renamed("Traces.disagreement", "Traces.disagreement_probs")
         return self.disagreement_probs
 

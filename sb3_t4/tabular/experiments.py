@@ -206,7 +206,7 @@ def lemma2_results(
     setups: list[EnvSetup], diagnostics: dict[str, dict[str, Any]], t_max: int = 100
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
     """
-    Lemma 2's right-hand side for the illustrative pairs (:data:`LEMMA2_PAIRS`, with ``E[A_1]`` 1 and ``d``) and for
+    Lemma 2's right-hand side for the illustrative pairs (``LEMMA2_PAIRS``, with ``E[A_1]`` 1 and ``d``) and for
     the measured ``(d, rho)`` of each setup, against the exact left-hand side of the coupled chains, for
     ``t = 1 .. t_max``.
 
