@@ -94,12 +94,9 @@ def make_model(row: Row, args: argparse.Namespace) -> Any:
 
 
 def timed_round(row: Row, args: argparse.Namespace) -> None:
-    start = time.perf_counter()
-    row.model.learn(args.steps, reset_num_timesteps=False)
-    row.learn.append((time.perf_counter() - start) / args.steps)
-    start = time.perf_counter()
-    row.model.train(gradient_steps=args.train_steps, batch_size=row.batch_size)
-    row.train.append((time.perf_counter() - start) / args.train_steps)
+    learn, train = speed.learn_and_train_seconds(row.model, args.steps, args.train_steps, row.batch_size)
+    row.learn.append(learn)
+    row.train.append(train)
 
 
 def profile(row: Row, args: argparse.Namespace) -> None:

@@ -174,16 +174,24 @@ def build_configs(args: argparse.Namespace) -> list[Config]:
     return configs
 
 
+def learn_and_train_seconds(model: BaseAlgorithm, steps: int, train_steps: int, batch_size: int) -> tuple[float, float]:
+    """Wall seconds per env step of ``learn(steps)`` (collection and its gradient steps) and per gradient step of a
+    direct ``train(train_steps, batch_size)``, the model going on from where it was."""
+    start = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    learn = (time.perf_counter() - start) / steps
+    start = time.perf_counter()
+    model.train(gradient_steps=train_steps, batch_size=batch_size)  # type: ignore[attr-defined]
+    return learn, (time.perf_counter() - start) / train_steps
+
+
 def timed_round(config: Config, args: argparse.Namespace) -> None:
     model, logger = config.model, config.logger
     assert model is not None and logger is not None
     logger.capturing = True
-    start = time.perf_counter()
-    model.learn(args.steps, reset_num_timesteps=False)
-    config.learn_s_per_step.append((time.perf_counter() - start) / args.steps)
-    start = time.perf_counter()
-    model.train(gradient_steps=args.train_steps, batch_size=config.batch_size)
-    config.train_s_per_step.append((time.perf_counter() - start) / args.train_steps)
+    learn, train = learn_and_train_seconds(model, args.steps, args.train_steps, config.batch_size)
+    config.learn_s_per_step.append(learn)
+    config.train_s_per_step.append(train)
     logger.capturing = False
     # acting, log beta, env stepping, storing and logging alone: SB3's learn() skips train() with gradient_steps=0
     gradient_steps, model.gradient_steps = model.gradient_steps, 0  # type: ignore[attr-defined]

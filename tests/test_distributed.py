@@ -251,6 +251,12 @@ def driver(*args: str, cwd: Path) -> subprocess.Popen:
     return subprocess.Popen(command, cwd=cwd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def finished_driver(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """``python -m sb3_t4.experiments ARGS`` in ``cwd``, run to its end (5 minutes at most), its output captured."""
+    command = [sys.executable, "-m", "sb3_t4.experiments", *args]
+    return subprocess.run(command, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=300)
+
+
 def interrupt_then_resume(args: list[str], folder: Path, tmp_path: Path, note: str) -> str:
     """Start a driver, interrupt it once its zoo runs, check that nothing looks finished, then resume; the output."""
     first = driver(*args, cwd=tmp_path)
@@ -262,9 +268,7 @@ def interrupt_then_resume(args: list[str], folder: Path, tmp_path: Path, note: s
     wait_for(lambda: not alive(zoo), "the interrupted zoo process to end", timeout=30)
     assert not (folder / DONE).exists()
     assert not list(folder.parent.parent.parent.rglob(DONE))
-    second = subprocess.run(
-        [sys.executable, "-m", "sb3_t4.experiments", *args], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300
-    )
+    second = finished_driver(args, tmp_path)
     assert second.returncode == 0, second.stdout + second.stderr
     assert "1 runs, 0 finished before (skipped), 1 to run" in second.stdout
     assert "runs 1/1 done (0 running, 0 failed)" in second.stdout
@@ -563,9 +567,7 @@ def test_ray_driver_interrupted_then_resumed_on_a_shared_log_dir(tmp_path, local
 def test_ray_local_instance_from_the_command_line(tmp_path, local_runs):
     """Without --address the driver starts (and stops) its own Ray instance with --n-jobs CPUs."""
     args = [*CLI_RUN, "--log-dir", str(tmp_path / "logs"), "--backend", "ray", "--n-jobs", "1"]
-    result = subprocess.run(
-        [sys.executable, "-m", "sb3_t4.experiments", *args], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300
-    )
+    result = finished_driver(args, tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "connected to a local Ray instance: 1 node(s), 1 CPU(s)" in result.stdout
     spec = cli_spec()
@@ -907,9 +909,7 @@ def test_dry_run_starts_no_engine(tmp_path, capsys):
 def test_tune_two_workers_share_one_journal_study_and_retrain(tmp_path):
     args = ["tune", "--algo", "sac_t4", "--env", "Pendulum-v1", "--workers", "2", "--n-trials", "2", "--steps", "200"]
     args += ["--eval-episodes", "1", "--params", "learning_starts:150", "--log-dir", "tune", "--progress-interval", "5"]
-    result = subprocess.run(
-        [sys.executable, "-m", "sb3_t4.experiments", *args], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300
-    )
+    result = finished_driver(args, tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
     journal = tmp_path / "tune" / "sac_t4-Pendulum-v1" / "study.log"
     from optuna.storages.journal import JournalFileBackend
@@ -1059,9 +1059,7 @@ def test_retrain_command_of_trial_zero_passes_its_parameters():
 def test_tune_on_ray(tmp_path):
     args = ["tune", "--algo", "sac_t4", "--env", "Pendulum-v1", "--workers", "2", "--n-trials", "1", "--steps", "200"]
     args += ["--eval-episodes", "1", "--params", "learning_starts:150", "--log-dir", "tune", "--backend", "ray"]
-    result = subprocess.run(
-        [sys.executable, "-m", "sb3_t4.experiments", *args], cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300
-    )
+    result = finished_driver(args, tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "workers 2/2 done, trials: 2 complete" in result.stdout and "--trial-id" in result.stdout
 
