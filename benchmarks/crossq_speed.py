@@ -242,6 +242,81 @@ def quartiles(values: list[float]) -> str:
     return f"{q2:.2f} ({q1:.2f}-{q3:.2f})"
 
 
+def measure(args: argparse.Namespace) -> tuple[Row, list[Row], list[tuple[int, float]]]:
+    """
+    The timed rounds (the module docstring's protocol): the reference row (CrossQ), the other rows, and the critics'
+    training-mode passes as ``(rows, ms)``.
+    """
+    reference = Row("crossq")
+    reference.model = make_model("crossq", args)
+    rows = [Row(key) for key in args.rows if key != "crossq"]
+    for row in [reference, *rows]:
+        row.model = row.model or make_model(row.key, args)
+        row.model.set_logger(Logger(folder=None, output_formats=[]))
+        row.model.learn(args.learning_starts)  # the warm-up: random actions, no update
+    passes: list[tuple[int, float]] = []  # (rows, ms) of the critics' training-mode pass
+    for _ in range(args.repeats):
+        random.shuffle(rows)
+        first = timed(reference, args, None)
+        results = [(row, timed(row, args, None)) for row in rows]
+        last = timed(reference, args, None)
+        ref = ((first[0] + last[0]) / 2, (first[1] + last[1]) / 2)
+        reference.learn.append(ref[0])
+        reference.train.append(ref[1])
+        for row, (learn, train) in results:
+            row.learn.append(learn)
+            row.train.append(train)
+            row.learn_ref.append(ref[0])
+            row.train_ref.append(ref[1])
+        for row in [reference, *rows]:  # the critics' pass at this round's mean row count of every row
+            seen = row.joint_rows[-args.train_steps :]
+            if seen:
+                n = round(float(np.mean(seen)))
+                passes.append((n, critic_pass_ms(reference.model, n)))
+
+    return reference, rows, passes
+
+
+def price_lines(measured: dict[str, Row], env_ms: float) -> list[str]:
+    """The report's price of the comparison (:data:`COMPARISON`): CPU core-hours as measured, GPU hours as estimated."""
+    lo, mid, hi = GPU_OP_US
+    lines = [
+        "",
+        f"Price of a comparison ({', '.join(label for _, label in COMPARISON)}; {SEEDS} seeds; "
+        f"{STEPS // 1000}k env steps, one gradient step each; evaluations left out), one process per run. On this "
+        "CPU: the measured CPU (process) time per env step, which the machine's other jobs inflate less than the "
+        "wall time, as core-hours. On one GPU: **an estimate, not a measurement** (no GPU was measured): "
+        f"per env step, the environment's measured time on the CPU, plus each torch op counted here at {mid:g} us of "
+        f"dispatch and launch ({lo:g} to {hi:g} in brackets), plus the FLOPs counted here at {GPU_FLOPS / 1e12:g} "
+        "TFLOP/s (fp32 on an H100-class GPU, about half its peak); it assumes nothing overlaps, and neither "
+        "transfers nor synchronisations are priced. The ops are counted on this CPU, where torch's default Adam "
+        "(the CrossQ rows') dispatches per parameter; on a GPU it takes its foreach implementation, with fewer ops:",
+        "",
+        "| run | CPU ms/env step | CPU hours per run | CPU core-hours (all seeds) | torch ops / env step "
+        "| GFLOP / env step | GPU ms/step (estimate) | GPU hours, all seeds, one run at a time (estimate) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    cpu_total, gpu_total = 0.0, [0.0, 0.0, 0.0]
+    for key, label in COMPARISON:
+        row = measured[key]
+        ms = float(np.median(row.learn_cpu)) * 1000
+        hours = ms * STEPS / 1000 / 3600
+        cpu_total += hours * SEEDS
+        gpu = [gpu_ms(row, env_ms, us) for us in GPU_OP_US]
+        gpu_hours = [g * STEPS / 1000 / 3600 * SEEDS for g in gpu]
+        gpu_total = [t + g for t, g in zip(gpu_total, gpu_hours, strict=True)]
+        lines.append(
+            f"| {label} | {ms:.1f} | {hours:.1f} | {hours * SEEDS:.0f} | {row.counts['ops_learn']:.0f} "
+            f"| {row.counts['flops_learn'] / 1e9:.1f} | {gpu[1]:.1f} ({gpu[0]:.1f}-{gpu[2]:.1f}) "
+            f"| {gpu_hours[1]:.1f} ({gpu_hours[0]:.1f}-{gpu_hours[2]:.1f}) |"
+        )
+    lines.append(
+        f"| total ({SEEDS * len(COMPARISON)} runs) | | | {cpu_total:.0f} | | | "
+        f"| {gpu_total[1]:.1f} ({gpu_total[0]:.1f}-{gpu_total[2]:.1f}) |"
+    )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="Walker2d-v5")
@@ -269,32 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore")
     started = time.perf_counter()
 
-    reference = Row("crossq")
-    reference.model = make_model("crossq", args)
-    rows = [Row(key) for key in args.rows if key != "crossq"]
-    for row in [reference, *rows]:
-        row.model = row.model or make_model(row.key, args)
-        row.model.set_logger(Logger(folder=None, output_formats=[]))
-        row.model.learn(args.learning_starts)  # the warm-up: random actions, no update
-    passes: list[tuple[int, float]] = []  # (rows, ms) of the critics' training-mode pass
-    for _ in range(args.repeats):
-        random.shuffle(rows)
-        first = timed(reference, args, None)
-        results = [(row, timed(row, args, None)) for row in rows]
-        last = timed(reference, args, None)
-        ref = ((first[0] + last[0]) / 2, (first[1] + last[1]) / 2)
-        reference.learn.append(ref[0])
-        reference.train.append(ref[1])
-        for row, (learn, train) in results:
-            row.learn.append(learn)
-            row.train.append(train)
-            row.learn_ref.append(ref[0])
-            row.train_ref.append(ref[1])
-        for row in [reference, *rows]:  # the critics' pass at this round's mean row count of every row
-            seen = row.joint_rows[-args.train_steps :]
-            if seen:
-                n = round(float(np.mean(seen)))
-                passes.append((n, critic_pass_ms(reference.model, n)))
+    reference, rows, passes = measure(args)
 
     for row in [reference, *rows]:  # ops and FLOPs, after the timed rounds (counting slows a step down)
         count(row, args)
@@ -353,41 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     measured = {row.key: row for row in ordered}
     if all(key in measured for key, _ in COMPARISON):
-        lo, mid, hi = GPU_OP_US
-        lines += [
-            "",
-            f"Price of a comparison ({', '.join(label for _, label in COMPARISON)}; {SEEDS} seeds; "
-            f"{STEPS // 1000}k env steps, one gradient step each; evaluations left out), one process per run. On this "
-            "CPU: the measured CPU (process) time per env step, which the machine's other jobs inflate less than the "
-            "wall time, as core-hours. On one GPU: **an estimate, not a measurement** (no GPU was measured): "
-            f"per env step, the environment's measured time on the CPU, plus each torch op counted here at {mid:g} us of "
-            f"dispatch and launch ({lo:g} to {hi:g} in brackets), plus the FLOPs counted here at {GPU_FLOPS / 1e12:g} "
-            "TFLOP/s (fp32 on an H100-class GPU, about half its peak); it assumes nothing overlaps, and neither "
-            "transfers nor synchronisations are priced. The ops are counted on this CPU, where torch's default Adam "
-            "(the CrossQ rows') dispatches per parameter; on a GPU it takes its foreach implementation, with fewer ops:",
-            "",
-            "| run | CPU ms/env step | CPU hours per run | CPU core-hours (all seeds) | torch ops / env step "
-            "| GFLOP / env step | GPU ms/step (estimate) | GPU hours, all seeds, one run at a time (estimate) |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        cpu_total, gpu_total = 0.0, [0.0, 0.0, 0.0]
-        for key, label in COMPARISON:
-            row = measured[key]
-            ms = float(np.median(row.learn_cpu)) * 1000
-            hours = ms * STEPS / 1000 / 3600
-            cpu_total += hours * SEEDS
-            gpu = [gpu_ms(row, env_ms, us) for us in GPU_OP_US]
-            gpu_hours = [g * STEPS / 1000 / 3600 * SEEDS for g in gpu]
-            gpu_total = [t + g for t, g in zip(gpu_total, gpu_hours, strict=True)]
-            lines.append(
-                f"| {label} | {ms:.1f} | {hours:.1f} | {hours * SEEDS:.0f} | {row.counts['ops_learn']:.0f} "
-                f"| {row.counts['flops_learn'] / 1e9:.1f} | {gpu[1]:.1f} ({gpu[0]:.1f}-{gpu[2]:.1f}) "
-                f"| {gpu_hours[1]:.1f} ({gpu_hours[0]:.1f}-{gpu_hours[2]:.1f}) |"
-            )
-        lines.append(
-            f"| total ({SEEDS * len(COMPARISON)} runs) | | | {cpu_total:.0f} | | | "
-            f"| {gpu_total[1]:.1f} ({gpu_total[0]:.1f}-{gpu_total[2]:.1f}) |"
-        )
+        lines += price_lines(measured, env_ms)
     reading = []
     for c in (1, 8):
         key = f"t4@{c}"
