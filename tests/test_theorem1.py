@@ -99,7 +99,9 @@ def test_search_matches_expected_operator(kind: str) -> None:
         ours = search_moduli(mdp, beta, pi, p, gammas, lambdas)
         for g, gamma in enumerate(gammas):
             for j, lambda_ in enumerate(lambdas):
-                op = expected_operator(mdp, "t4", gamma, beta, pi, lambda_, cap=math.inf, disagreement=kind, use_horizon=False)
+                op = expected_operator(
+                    mdp, "t4", gamma, beta, pi, lambda_, cap_length=math.inf, disagreement=kind, use_horizon=False
+                )
                 assert ours[g, j] == pytest.approx(op.sup_modulus, rel=1e-10)
         assert max_disagreement(beta, pi, kind) == pytest.approx(reference_xi(beta, p, kind))
 
