@@ -32,7 +32,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sb3_t4.experiments.analysis.scores import probability_of_improvement
 from sb3_t4.experiments.presets import get_preset
 
 # The walker grid's reading of the truncation length, its claim table and its seed counts, used as they are.
@@ -53,30 +52,6 @@ DIFFERS_AGAINST = (("td3", "sac"), ("td3_n5", "sac_n5"))
 SCORES = ("final", "auc", "early_50")
 
 
-class Pairs:
-    """P(X > Y) of any two variants of ``scores.csv``, computed once each."""
-
-    def __init__(self, scores: pd.DataFrame, reps: int) -> None:
-        self.scores, self.reps = scores, reps
-        self.envs = sorted(scores.env.unique())
-        self.variants = set(scores.variant)
-        self._found: dict[tuple[str, str, str], tuple[float, float, float]] = {}
-
-    def has(self, *variants: str) -> bool:
-        return all(variant in self.variants for variant in variants)
-
-    def matrix(self, variant: str, score: str) -> np.ndarray:
-        table = self.scores[self.scores.variant == variant].pivot(index="seed", columns="env", values=score)
-        return table.dropna()[self.envs].to_numpy(dtype=float)
-
-    def __call__(self, score: str, x: str, y: str) -> tuple[float, float, float]:
-        key = (score, x, y)
-        if key not in self._found:
-            pair = {"pair": (self.matrix(x, score), self.matrix(y, score))}
-            self._found[key] = probability_of_improvement(pair, reps=self.reps)["pair"]
-        return self._found[key]
-
-
 def _p(values: tuple[float, float, float]) -> str:
     return f"{values[0]:.2f} [{values[1]:.2f}, {values[2]:.2f}]"
 
@@ -94,7 +69,7 @@ def differs(td3: str, sac: str) -> str:
     return "undecided"
 
 
-def t4_claims(pairs: Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
+def t4_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
     """ "TD3-T4 consistently outperforms multi-step baselines" (final) "and achieves faster convergence" (AUC)."""
     if not pairs.has(T4, *BASELINES):
         return
@@ -117,7 +92,7 @@ def t4_claims(pairs: Pairs, seeds: walker.Seeds, lines: list[str], readings: wal
         lines += ["| " + " | ".join(_p(found[base]) for base in BASELINES) + f" | {shown} |", ""]
 
 
-def method_claims(pairs: Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
+def method_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
     """Retrace lags behind T4; the non-conservative methods underperform one-step TD3 (final score)."""
     rows = []
     if pairs.has(T4, "td3_retrace"):
@@ -142,7 +117,7 @@ def method_claims(pairs: Pairs, seeds: walker.Seeds, lines: list[str], readings:
         lines += ["|---|---|---|---|", *rows, ""]
 
 
-def backbone_claims(pairs: Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
+def backbone_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
     """TD3-X against SAC-X per operator, and "T4 fares differently with TD3" against one-step and n_steps=5."""
     present = [(td3, sac) for td3, sac in BACKBONE_PAIRS if pairs.has(td3, sac)]
     if not present:
@@ -226,16 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     scores = pd.read_csv(args.report / "scores.csv", comment="#")
     found = scores.groupby("variant").seed.nunique().to_dict()
     seeds = walker.Seeds(found, len(get_preset(args.preset).seeds))
-    pairs = Pairs(scores, args.reps)
-    lines = [
-        "# The claims of Figure 7 and the backbone comparison, read by the rules of README.md",
-        "",
-        f"Command: `{command}`",
-        "",
-        "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(found.items())) + ". A CI is the "
-        "95% stratified-bootstrap interval; P(X > Y) > 0.5 favours X.",
-        "",
-    ]
+    pairs = walker.Pairs(scores, args.reps)
+    lines = walker.header("The claims of Figure 7 and the backbone comparison, read by the rules of README.md", command, found)
     readings = walker.Readings()
     t4_claims(pairs, seeds, lines, readings)
     method_claims(pairs, seeds, lines, readings)
@@ -244,13 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     backbone_claims(pairs, seeds, lines, readings)
     if (args.report / "wall_times.csv").exists():
         wall_clock(pd.read_csv(args.report / "wall_times.csv", comment="#"), lines)
-    if args.out:
-        lines += [f"Every reading above, by id: `{args.out.with_suffix('.csv').name}`.", ""]
-    text = "\n".join(lines).rstrip("\n") + "\n"
-    print(text, end="")
-    if args.out:
-        args.out.write_text(text)
-        readings.write(args.out.with_suffix(".csv"), command)
+    walker.finish(lines, readings, args.out, command)
     return 0
 
 

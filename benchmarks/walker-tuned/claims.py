@@ -23,16 +23,20 @@ cite, ``tests/test_claims.py``): ``<score>:<x>><y>`` for a P(X > Y) (``better``,
 from __future__ import annotations
 
 import argparse
-import csv
+import importlib.util
 import shlex
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
-from sb3_t4.experiments.analysis.scores import probability_of_improvement
+# The walker grid's claim table, pairs and file writing, used as they are.
+_SPEC = importlib.util.spec_from_file_location("walker_claims", Path(__file__).resolve().parents[1] / "walker" / "claims.py")
+assert _SPEC is not None and _SPEC.loader is not None
+walker = importlib.util.module_from_spec(_SPEC)
+sys.modules[_SPEC.name] = walker
+_SPEC.loader.exec_module(walker)
 
 SCORES = ("final", "auc")
 NAN = float("nan")
@@ -55,15 +59,6 @@ def side(low: float, high: float) -> str:
     return "above" if low > 0.5 else "below" if high < 0.5 else "across"
 
 
-def comparison(low: float, high: float) -> str:
-    return {"above": "better", "below": "worse", "across": "undecided"}[side(low, high)]
-
-
-def better_claim(low: float, high: float) -> str:
-    """ "X is better than Y": supported above, contradicted below, undecided across."""
-    return {"above": "supported", "below": "contradicted", "across": "undecided"}[side(low, high)]
-
-
 def rescue_readings(t_n: tuple[float, float], t_n5: tuple[float, float]) -> tuple[str, str]:
     """
     ``(tuning rescues T4, T4 loses even when tuned)`` from the CIs of P(T > N) and P(T > N5): the first is supported
@@ -80,152 +75,65 @@ def rescue_readings(t_n: tuple[float, float], t_n5: tuple[float, float]) -> tupl
     return "undecided", "undecided"
 
 
-class Readings:
-    """The rows of ``claims.csv``: ``id -> (statement, reading, value, low, high, seeds)``."""
-
-    COLUMNS = ("id", "statement", "reading", "value", "low", "high", "seeds")
-
-    def __init__(self) -> None:
-        self.rows: dict[str, dict[str, object]] = {}
-
-    def add(self, key: str, statement: str, reading: str, value: float, low: float, high: float, seeds: str) -> None:
-        self.rows[key] = dict(id=key, statement=statement, reading=reading, value=value, low=low, high=high, seeds=seeds)
-
-    def write(self, path: Path, command: str) -> None:
-        with open(path, "w", newline="") as file:
-            file.write(f"# command: {command}\n")
-            writer = csv.DictWriter(file, fieldnames=self.COLUMNS)
-            writer.writeheader()
-            for row in self.rows.values():
-                writer.writerow({k: ("" if v != v else f"{v:.6g}") if isinstance(v, float) else v for k, v in row.items()})
-
-
-class Confirmation:
-    """The scores of the methods and the pairs the rules read, computed once."""
-
-    def __init__(self, scores: pd.DataFrame, methods: Methods, expected_seeds: int, reps: int) -> None:
-        self.scores, self.methods, self.expected, self.reps = scores, methods, expected_seeds, reps
-        self.seeds = scores.groupby("variant").seed.nunique().to_dict()
-        self.envs = sorted(scores.env.unique())
-        self._pairs: dict[tuple[str, str, str], tuple[float, float, float]] = {}
-
-    def has(self, *variants: str) -> bool:
-        return all(self.seeds.get(variant, 0) > 0 for variant in variants)
-
-    def matrix(self, variant: str, score: str) -> np.ndarray:
-        """``[seeds, envs]`` of one variant's score."""
-        table = self.scores[self.scores.variant == variant].pivot(index="seed", columns="env", values=score)
-        return table.dropna()[self.envs].to_numpy(dtype=float)
-
-    def pair(self, score: str, x: str, y: str) -> tuple[float, float, float]:
-        """P(X > Y) on ``score``: ``(point, low, high)``."""
-        key = (score, x, y)
-        if key not in self._pairs:
-            found = probability_of_improvement({"pair": (self.matrix(x, score), self.matrix(y, score))}, reps=self.reps)
-            self._pairs[key] = found["pair"]
-        return self._pairs[key]
-
-    def seeds_of(self, *variants: str) -> str:
-        return ", ".join(str(self.seeds.get(variant, 0)) for variant in variants)
-
-    def interim(self, *variants: str) -> str:
-        fewest = min(self.seeds.get(variant, 0) for variant in variants)
-        return f" (interim: {fewest} of {self.expected} seeds)" if fewest < self.expected else ""
-
-
 def _p(point: float, low: float, high: float) -> str:
     return f"{point:.2f} [{low:.2f}, {high:.2f}]"
 
 
-def read(confirmation: Confirmation, tuned_n_steps: int | None, readings: Readings) -> list[str]:
-    """Every rule on each score, as Markdown sections; the readings are added to ``readings``."""
-    return [line for score in SCORES for line in read_score(confirmation, score, tuned_n_steps, readings)]
+class Seeds(walker.Seeds):
+    """The walker grid's seed counts, read from ``scores.csv``."""
+
+    def __init__(self, scores: pd.DataFrame, expected: int) -> None:
+        super().__init__(scores.groupby("variant").seed.nunique().to_dict(), expected)
 
 
-def read_score(c: Confirmation, score: str, tuned_n_steps: int | None, readings: Readings) -> list[str]:
-    """The pairs and the rules on one score, as a Markdown section."""
-    m = c.methods
-    lines: list[str] = []
-    lines += [f"## {'Final score' if score == 'final' else 'AUC'}", ""]
+def rules(m: Methods, tuned_n_steps: int | None) -> list[tuple[str, str, str, list[tuple[str, str]]]]:
+    """The one-pair rules: ``(id, claim, rule, [(x, y)])``, each read ``supported`` when P(X > Y) lies above 0.5."""
+    found = [("improves_t4", "Tuning improves T4", "P(T > T0) above 0.5", [(m.tuned_t4, m.packaged_t4)])]
+    if tuned_n_steps != 5:
+        found.append(("changes_baseline", "Tuning changes the baseline", "P(N > N5) above 0.5", [(m.tuned_sac, m.n5)]))
+    found.append(("improves_pql", "Tuning improves PQL", "P(P > P0) above 0.5", [(m.tuned_pql, m.packaged_pql)]))
+    found.append(("t4_beats_pql", "T4 beats PQL when both are tuned", "P(T > P) above 0.5", [(m.tuned_t4, m.tuned_pql)]))
+    return found
+
+
+def read_score(
+    pairs: walker.Pairs, seeds: Seeds, m: Methods, score: str, tuned_n_steps: int | None, readings: walker.Readings
+) -> list[str]:
+    """The pairs and the rules on one score, as a Markdown section; the readings are added to ``readings``."""
+    lines = [f"## {'Final score' if score == 'final' else 'AUC'}", ""]
     if score == "final":
         lines += ["The final score decides; the AUC section below reads the same rules.", ""]
     lines += ["| P(X > Y) | seeds | value | reading |", "|---|---|---|---|"]
-    pairs = [(m.tuned_t4, m.tuned_sac), (m.tuned_t4, m.n5), (m.tuned_t4, m.packaged_t4)]
-    pairs += [(m.tuned_sac, m.n5), (m.tuned_pql, m.packaged_pql), (m.tuned_t4, m.tuned_pql)]
-    for x, y in pairs:
-        if not c.has(x, y):
-            continue
-        point, low, high = c.pair(score, x, y)
-        readings.add(
-            f"{score}:{x}>{y}", f"P({x} > {y}), {score} score", comparison(low, high), point, low, high, c.seeds_of(x, y)
-        )
-        lines.append(
-            f"| P({x} > {y}) | {c.seeds_of(x, y)} | {_p(point, low, high)} | {comparison(low, high)}{c.interim(x, y)} |"
-        )
+    compared = [(m.tuned_t4, m.tuned_sac), (m.tuned_t4, m.n5), (m.tuned_t4, m.packaged_t4)]
+    compared += [(m.tuned_sac, m.n5), (m.tuned_pql, m.packaged_pql), (m.tuned_t4, m.tuned_pql)]
+    for x, y in compared:
+        if pairs.has(x, y):
+            point, low, high = pairs(score, x, y)
+            readings.pair(score, x, y, point, low, high, seeds.of(x, y))
+            reading = walker.comparison(low, high)
+            lines.append(f"| P({x} > {y}) | {seeds.of(x, y)} | {_p(point, low, high)} | {reading}{seeds.mark(x, y)} |")
     lines += ["", "| claim | rule | intervals | reading |", "|---|---|---|---|"]
 
     def claim(key: str, name: str, rule: str, result: str, cited: list[tuple[str, str]]) -> None:
-        intervals = "; ".join(f"P({x} > {y}) {_p(*c.pair(score, x, y))}" for x, y in cited)
-        values = c.pair(score, *cited[0]) if len(cited) == 1 else (NAN, NAN, NAN)
-        variants = [v for pair in cited for v in pair]
-        seeds = c.seeds_of(*dict.fromkeys(variants))
-        readings.add(f"{key}:{score}", f'"{name}" ({score}): {rule}', result, *values, seeds)
-        lines.append(f'| "{name}" | {rule} | {intervals} | **{result}**{c.interim(*variants)} |')
+        intervals = "; ".join(f"P({x} > {y}) {_p(*pairs(score, x, y))}" for x, y in cited)
+        values = pairs(score, *cited[0]) if len(cited) == 1 else (NAN, NAN, NAN)
+        variants = list(dict.fromkeys(v for pair in cited for v in pair))
+        readings.add(f"{key}:{score}", f'"{name}" ({score}): {rule}', result, *values, seeds.of(*variants))
+        lines.append(f'| "{name}" | {rule} | {intervals} | **{result}**{seeds.mark(*variants)} |')
 
-    if c.has(m.tuned_t4, m.tuned_sac, m.n5):
-        rescues, loses = rescue_readings(c.pair(score, m.tuned_t4, m.tuned_sac)[1:], c.pair(score, m.tuned_t4, m.n5)[1:])
+    if pairs.has(m.tuned_t4, m.tuned_sac, m.n5):
         cited = [(m.tuned_t4, m.tuned_sac), (m.tuned_t4, m.n5)]
+        rescues, loses = rescue_readings(*(pairs(score, x, y)[1:] for x, y in cited))
         claim("rescues", "Tuning rescues T4", "P(T > N) above 0.5 and P(T > N5) not below", rescues, cited)
         claim("loses", "T4 loses even when tuned", "P(T > N) or P(T > N5) below 0.5", loses, cited)
-    if c.has(m.tuned_t4, m.packaged_t4):
-        low_high = c.pair(score, m.tuned_t4, m.packaged_t4)[1:]
-        claim(
-            "improves_t4",
-            "Tuning improves T4",
-            "P(T > T0) above 0.5",
-            better_claim(*low_high),
-            [(m.tuned_t4, m.packaged_t4)],
-        )
+    for key, name, rule, cited in rules(m, tuned_n_steps):
+        if pairs.has(*cited[0]):
+            claim(key, name, rule, walker.reading(*pairs(score, *cited[0])[1:]), cited)
     if tuned_n_steps == 5:
-        readings.add(
-            f"changes_baseline:{score}",
-            '"Tuning changes the baseline": the best n_steps is 5, N is N5',
-            "nothing to read",
-            NAN,
-            NAN,
-            NAN,
-            "",
-        )
+        statement = '"Tuning changes the baseline": the best n_steps is 5, N is N5'
+        readings.add(f"changes_baseline:{score}", statement, "nothing to read", NAN, NAN, NAN, "")
         lines.append('| "Tuning changes the baseline" | best `n_steps` 5: N is N5 | | **nothing to read** |')
-    elif c.has(m.tuned_sac, m.n5):
-        low_high = c.pair(score, m.tuned_sac, m.n5)[1:]
-        claim(
-            "changes_baseline",
-            "Tuning changes the baseline",
-            "P(N > N5) above 0.5",
-            better_claim(*low_high),
-            [(m.tuned_sac, m.n5)],
-        )
-    if c.has(m.tuned_pql, m.packaged_pql):
-        low_high = c.pair(score, m.tuned_pql, m.packaged_pql)[1:]
-        claim(
-            "improves_pql",
-            "Tuning improves PQL",
-            "P(P > P0) above 0.5",
-            better_claim(*low_high),
-            [(m.tuned_pql, m.packaged_pql)],
-        )
-    if c.has(m.tuned_t4, m.tuned_pql):
-        low_high = c.pair(score, m.tuned_t4, m.tuned_pql)[1:]
-        claim(
-            "t4_beats_pql",
-            "T4 beats PQL when both are tuned",
-            "P(T > P) above 0.5",
-            better_claim(*low_high),
-            [(m.tuned_t4, m.tuned_pql)],
-        )
-    lines.append("")
-    return lines
+    return [*lines, ""]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,36 +151,21 @@ def main(argv: list[str] | None = None) -> int:
     command = "python benchmarks/walker-tuned/claims.py " + shlex.join(argv)
     methods = Methods(**{field: getattr(args, field) for field in vars(Methods())})
     scores = pd.read_csv(args.report / "scores.csv", comment="#")
-    confirmation = Confirmation(scores, methods, args.seeds, args.reps)
-    names = ", ".join(
-        f"{label} `{getattr(methods, field)}`"
-        for field, label in (
-            ("tuned_t4", "T"),
-            ("packaged_t4", "T0"),
-            ("tuned_sac", "N"),
-            ("n5", "N5"),
-            ("tuned_pql", "P"),
-            ("packaged_pql", "P0"),
-        )
+    seeds, pairs = Seeds(scores, args.seeds), walker.Pairs(scores, args.reps)
+    lines = walker.header("The confirmation of the tuned configurations, read by the rules of README.md", command, seeds.found)
+    names = (
+        ("tuned_t4", "T"),
+        ("packaged_t4", "T0"),
+        ("tuned_sac", "N"),
+        ("n5", "N5"),
+        ("tuned_pql", "P"),
+        ("packaged_pql", "P0"),
     )
-    lines = [
-        "# The confirmation of the tuned configurations, read by the rules of README.md",
-        "",
-        f"Command: `{command}`",
-        "",
-        f"Methods: {names}. Seeds: " + ", ".join(f"{v} {n}" for v, n in sorted(confirmation.seeds.items())) + ". A CI is "
-        "the 95% stratified-bootstrap interval of P(X > Y); above 0.5 favours X.",
-        "",
-    ]
-    readings = Readings()
-    lines += read(confirmation, args.tuned_n_steps, readings)
-    if args.out:
-        lines += [f"Every reading above, by id: `{args.out.with_suffix('.csv').name}`.", ""]
-    text = "\n".join(lines).rstrip("\n") + "\n"
-    print(text, end="")
-    if args.out:
-        args.out.write_text(text)
-        readings.write(args.out.with_suffix(".csv"), command)
+    lines += ["Methods: " + ", ".join(f"{label} `{getattr(methods, field)}`" for field, label in names) + ".", ""]
+    readings = walker.Readings()
+    for score in SCORES:
+        lines += read_score(pairs, seeds, methods, score, args.tuned_n_steps, readings)
+    walker.finish(lines, readings, args.out, command)
     return 0
 
 

@@ -81,6 +81,30 @@ class Readings:
                 writer.writerow({k: ("" if v != v else f"{v:.6g}") if isinstance(v, float) else v for k, v in row.items()})
 
 
+def header(title: str, command: str, seeds: dict[str, int]) -> list[str]:
+    """The first lines of a claims file: its title, the command that wrote it and the seeds per variant."""
+    return [
+        f"# {title}",
+        "",
+        f"Command: `{command}`",
+        "",
+        "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(seeds.items())) + ". A CI is the "
+        "95% stratified-bootstrap interval; P(X > Y) > 0.5 favours X.",
+        "",
+    ]
+
+
+def finish(lines: list[str], readings: Readings, out: Path | None, command: str) -> None:
+    """Print the claims file; with ``out``, write it there and its readings beside it (``claims.csv``)."""
+    if out:
+        lines = [*lines, f"Every reading above, by id: `{out.with_suffix('.csv').name}`.", ""]
+    text = "\n".join(lines).rstrip("\n") + "\n"
+    print(text, end="")
+    if out:
+        out.write_text(text)
+        readings.write(out.with_suffix(".csv"), command)
+
+
 def interval_mean(steps: np.ndarray, values: np.ndarray, low: int, high: int) -> float:
     """The mean of the values logged at steps in ``(low, high]``."""
     inside = (steps > low) & (steps <= high)
@@ -106,6 +130,31 @@ class Seeds:
     def mark(self, *variants: str) -> str:
         fewest = min(self.found.get(variant, 0) for variant in variants)
         return f" (interim: {fewest} of {self.expected} seeds)" if fewest < self.expected else ""
+
+
+class Pairs:
+    """P(X > Y) of any two variants of ``scores.csv`` (``pairs(score, x, y)``: point, low, high), each computed once,
+    with the report's function and bootstrap (``reps`` resamples where the CI cannot be exact, seed 0)."""
+
+    def __init__(self, scores: pd.DataFrame, reps: int) -> None:
+        self.scores, self.reps = scores, reps
+        self.envs = sorted(scores.env.unique())
+        self.variants = set(scores.variant)
+        self._found: dict[tuple[str, str, str], tuple[float, float, float]] = {}
+
+    def has(self, *variants: str) -> bool:
+        return all(variant in self.variants for variant in variants)
+
+    def matrix(self, variant: str, score: str) -> np.ndarray:
+        table = self.scores[self.scores.variant == variant].pivot(index="seed", columns="env", values=score)
+        return table.dropna()[self.envs].to_numpy(dtype=float)
+
+    def __call__(self, score: str, x: str, y: str) -> tuple[float, float, float]:
+        key = (score, x, y)
+        if key not in self._found:
+            pair = {"pair": (self.matrix(x, score), self.matrix(y, score))}
+            self._found[key] = probability_of_improvement(pair, reps=self.reps)["pair"]
+        return self._found[key]
 
 
 def _p(row: pd.Series) -> str:
@@ -300,28 +349,14 @@ def main(argv: list[str] | None = None) -> int:
     scores = _csv(args.report / "scores.csv")
     found = scores.groupby("variant").seed.nunique().to_dict()
     seeds = Seeds(found, len(get_preset(args.preset).seeds))
-    lines = [
-        "# The claims of Figure 4, read by the rules of README.md",
-        "",
-        f"Command: `{command}`",
-        "",
-        "Seeds per variant: " + ", ".join(f"{variant} {n}" for variant, n in sorted(found.items())) + ". A CI is the "
-        "95% stratified-bootstrap interval; P(X > Y) > 0.5 favours X.",
-        "",
-    ]
+    lines = header("The claims of Figure 4, read by the rules of README.md", command, found)
     readings = Readings()
     t4_claims(poi, seeds, lines, readings)
     non_conservative_claim(scores, args.reps, seeds, lines, readings)
     trace_claim(args.log_dir, args.preset, args.warmup, args.window, seeds, lines, readings)
     if backbone_claim(poi, seeds, lines, readings):
         backbone_wall_clock(_csv(args.report / "wall_times.csv"), lines)
-    if args.out:
-        lines += [f"Every reading above, by id: `{args.out.with_suffix('.csv').name}`.", ""]
-    text = "\n".join(lines).rstrip("\n") + "\n"
-    print(text, end="")
-    if args.out:
-        args.out.write_text(text)
-        readings.write(args.out.with_suffix(".csv"), command)
+    finish(lines, readings, args.out, command)
     return 0
 
 
