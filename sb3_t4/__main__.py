@@ -29,8 +29,9 @@ def _option(parser: argparse.ArgumentParser, text: str) -> tuple[str, Any]:
         return name, value
 
 
-def main(argv: list[str] | None = None) -> float:
-    parser = argparse.ArgumentParser(prog="python -m sb3_t4", description=__doc__.strip().splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``python -m sb3_t4``."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_t4", description=(__doc__ or "").strip().splitlines()[0])
     parser.add_argument("--env", default="Pendulum-v1", help="Gymnasium id (continuous actions)")
     parser.add_argument("--operator", default="t4", choices=sorted(OPERATORS))
     parser.add_argument("--steps", type=int, default=10_000, help="environment steps")
@@ -58,6 +59,12 @@ def main(argv: list[str] | None = None) -> float:
         default=1,
         help="torch CPU threads (small MLPs run fastest on one; <= 0 keeps torch's default)",
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> float:
+    """Train and evaluate as the command line says; the mean evaluation return."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.num_threads > 0:
         th.set_num_threads(args.num_threads)

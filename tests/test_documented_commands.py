@@ -1,5 +1,7 @@
 """
-Every ``python -m sb3_t4.experiments`` command that the repository's prose shows parses with the package's own parser.
+Every command line of the package that the repository's prose shows parses with the package's own parser:
+``python -m sb3_t4``, ``python -m sb3_t4.experiments``, ``python -m sb3_t4.tabular`` and
+``python -m sb3_t4.tabular.theorem1_report``; and no prose names another ``python -m sb3_t4...`` module.
 
 The README, the docs pages, the benchmark reports, READMEs and scripts, and the package's docstrings show commands
 that users paste. A renamed or mistyped option (``run --workers`` for ``run --n-jobs``) would only show when someone
@@ -15,15 +17,28 @@ import contextlib
 import io
 import re
 import shlex
+import subprocess
+import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from sb3_t4.experiments.__main__ import SUBCOMMANDS, build_parser
+import sb3_t4.__main__
+import sb3_t4.experiments.__main__
+import sb3_t4.tabular.__main__
+import sb3_t4.tabular.theorem1_report
 
 ROOT = Path(__file__).resolve().parents[1]
-PREFIX = "python -m sb3_t4.experiments "
-PLACEHOLDER = re.compile(r"^[A-Z][A-Z0-9_]*$|\.\.\.|<[^>]+>")
+#: Each command line of the package: what parses its arguments (exits 2 on bad ones).
+PARSERS: dict[str, Callable[[list[str]], object]] = {
+    "sb3_t4": lambda argv: sb3_t4.__main__.build_parser().parse_args(argv),
+    "sb3_t4.experiments": lambda argv: sb3_t4.experiments.__main__.build_parser().parse_args(argv),
+    "sb3_t4.tabular": sb3_t4.tabular.__main__.parse_args,
+    "sb3_t4.tabular.theorem1_report": lambda argv: sb3_t4.tabular.theorem1_report.build_parser().parse_args(argv),
+}
+COMMAND = re.compile(r"python -m (sb3_t4[\w.]*)(?=[\s`]|$)")
+PLACEHOLDER = re.compile(r"^[A-Z][A-Z0-9_]*\]?$|^\[|\.\.\.|<[^>]+>")  # N, COMMIT, [--seeds N], ..., <dir>
 SHELL_OPERATORS = {"&", "|", ";", "&&", "||", ")", "<"}
 
 
@@ -34,15 +49,16 @@ def documented_files() -> list[Path]:
     return sorted(path for path in files if "_build" not in path.parts)
 
 
-def commands(text: str) -> list[tuple[int, list[str]]]:
-    """``(line, argv)`` of every command of ``text`` that this file checks (see the module's docstring)."""
+def commands(text: str) -> list[tuple[int, str, list[str]]]:
+    """``(line, module, argv)`` of every command of ``text`` that this file checks (see the module's docstring)."""
     found = []
     lines = text.split("\n")
     for number, line in enumerate(lines, 1):
-        at = line.find(PREFIX)
-        if at < 0:
+        match = COMMAND.search(line)
+        if match is None:
             continue
-        command = line[at + len(PREFIX) :]
+        module, at = match.group(1), match.start()
+        command = line[match.end() :]
         follow = number
         span = "``" if line[:at].endswith("``") else "`" if line[:at].endswith("`") else None
         if span:  # an inline code span, which prose may wrap over lines
@@ -62,20 +78,22 @@ def commands(text: str) -> list[tuple[int, list[str]]]:
             if word in SHELL_OPERATORS or word.startswith((">", "2>", "&>")):
                 break
             argv.append(word)
-        if not argv or argv[0] not in SUBCOMMANDS:  # output (``run: error: ...``) or prose
-            continue
+        if module == "sb3_t4.experiments" and (not argv or argv[0] not in sb3_t4.experiments.__main__.SUBCOMMANDS):
+            continue  # output (``run: error: ...``) or prose
         if not any(word.startswith("--") for word in argv) or any(PLACEHOLDER.search(word) for word in argv):
             continue
-        found.append((number, argv))
+        found.append((number, module, argv))
     return found
 
 
-def parse_error(argv: list[str]) -> str | None:
-    """What the parser says of ``argv``, or None when it parses."""
+def parse_error(module: str, argv: list[str]) -> str | None:
+    """What ``python -m MODULE`` says of ``argv`` (without running it), or None when it parses."""
+    if module not in PARSERS:
+        return f"{module} is not a command line of the package (one of {', '.join(PARSERS)})"
     said = io.StringIO()
     try:
         with contextlib.redirect_stderr(said), contextlib.redirect_stdout(io.StringIO()):
-            build_parser().parse_args(argv)
+            PARSERS[module](argv)
     except SystemExit as exit:
         if exit.code:
             return said.getvalue().strip().splitlines()[-1]
@@ -85,11 +103,11 @@ def parse_error(argv: list[str]) -> str | None:
 def test_every_documented_command_parses():
     checked, wrong = 0, []
     for path in documented_files():
-        for number, argv in commands(path.read_text()):
+        for number, module, argv in commands(path.read_text()):
             checked += 1
-            error = parse_error(argv)
+            error = parse_error(module, argv)
             if error is not None:
-                wrong.append(f"{path.relative_to(ROOT)}:{number}: {shlex.join(argv)}\n    {error}")
+                wrong.append(f"{path.relative_to(ROOT)}:{number}: python -m {module} {shlex.join(argv)}\n    {error}")
     assert not wrong, "\n".join(wrong)
     assert checked >= 40, f"only {checked} documented commands found: has the prefix or the layout changed?"
 
@@ -111,6 +129,7 @@ def test_every_documented_command_parses():
         ),
         ("python -m sb3_t4.experiments list --preset walker   # the price", ["list", "--preset", "walker"]),
         ("python -m sb3_t4.experiments run --preset hopper --steps N", None),
+        ("``python -m sb3_t4.tabular.theorem1_report --out x [--seeds N]``", None),
         ("python -m sb3_t4.experiments run: error: logs is in use by another driver", None),
         ("`python -m sb3_t4.experiments pack` writes the runs", None),
         (
@@ -125,9 +144,25 @@ def test_every_documented_command_parses():
 )
 def test_the_commands_read_from_text(text, expected):
     found = commands(text)
-    assert (found[0][1] if found else None) == expected
+    assert (found[0][2] if found else None) == expected
 
 
-def test_a_wrong_option_is_reported():
-    assert "unrecognized arguments: --workers 2" in parse_error(["run", "--preset", "walker", "--workers", "2"])
-    assert parse_error(["run", "--preset", "walker", "--n-jobs", "2"]) is None
+def test_a_wrong_option_or_module_is_reported():
+    run = ["run", "--preset", "walker"]
+    assert "unrecognized arguments: --workers 2" in parse_error("sb3_t4.experiments", [*run, "--workers", "2"])
+    assert parse_error("sb3_t4.experiments", [*run, "--n-jobs", "2"]) is None
+    assert "invalid choice: 'tq4'" in parse_error("sb3_t4", ["--operator", "tq4"])
+    assert parse_error("sb3_t4.tabular", ["--env", "CliffWalking-v1", "--out", "x"]) is None
+    assert "--gamma must be in [0, 1)" in parse_error("sb3_t4.tabular", ["--gamma", "1.5"])
+    assert parse_error("sb3_t4.tabular.theorem1_report", ["--out", "x", "--seeds", "2"]) is None
+    # a module that computes only (its command line moved): named, not parsed
+    assert "not a command line of the package" in parse_error("sb3_t4.tabular.theorem1", ["--out", "x"])
+    assert commands("run `python -m sb3_t4.tabular.theorem1 --out benchmarks/tabular` to")[0][1] == "sb3_t4.tabular.theorem1"
+
+
+def test_the_compute_only_module_names_the_command_line(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_t4.tabular.theorem1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 1 and "python -m sb3_t4.tabular.theorem1_report" in result.stderr
+    assert not any(tmp_path.iterdir())

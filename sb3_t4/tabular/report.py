@@ -678,7 +678,7 @@ def _section_theorem1_search(out: Path) -> list[str]:
     return [
         "### Theorem 1 beyond this grid",
         "",
-        "The grid above has mostly deterministic targets (xi = 1) and gamma >= 0.3. `python -m sb3_t4.tabular.theorem1 "
+        "The grid above has mostly deterministic targets (xi = 1) and gamma >= 0.3. `python -m sb3_t4.tabular.theorem1_report "
         f"--out {out}` searches small random MDPs with stochastic targets, the state-level p of Eq. (7) and both "
         "proxies, over many discounts and trace decays, with the untruncated operator of Eq. (6). Counts over its "
         "instances where Eq. (8) holds (from `theorem1_search.csv`):",

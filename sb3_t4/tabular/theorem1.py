@@ -740,3 +740,10 @@ def spectral_radii(result: SearchResult, mask: np.ndarray) -> np.ndarray:
         m = operator_matrix(mdp, behaviour, target, p, result.config.gammas[g], result.config.lambdas[j])
         radii.append(float(np.max(np.abs(np.linalg.eigvals(m)))))
     return np.array(radii)
+
+
+if __name__ == "__main__":  # the command line lives with the report writing
+    raise SystemExit(
+        "python -m sb3_t4.tabular.theorem1: this module only computes; the search and its report are "
+        "python -m sb3_t4.tabular.theorem1_report (--out, --seeds)"
+    )

@@ -330,12 +330,18 @@ def write_outputs(out: Path, config: SearchConfig, command: str) -> tuple[Path, 
     return csv_path, md_path, result, examples
 
 
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``python -m sb3_t4.tabular.theorem1_report``."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_t4.tabular.theorem1_report", description=DESCRIPTION)
+    parser.add_argument("--out", type=Path, default=Path("reports/tabular"), help="output folder (default: %(default)s)")
+    parser.add_argument("--seeds", type=int, default=SearchConfig.seeds, help="MDP seeds per size (default: %(default)s)")
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: ``python -m sb3_t4.tabular.theorem1_report --out benchmarks/tabular [--seeds N]``."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog=f"python -m {__spec__.name if __spec__ else __name__}", description=DESCRIPTION)
-    parser.add_argument("--out", type=Path, default=Path("reports/tabular"), help="output folder (default: %(default)s)")
-    parser.add_argument("--seeds", type=int, default=SearchConfig.seeds, help="MDP seeds per size (default: %(default)s)")
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
