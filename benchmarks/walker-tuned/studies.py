@@ -130,6 +130,9 @@ def plot_history(studies: dict[str, Any], path: Path) -> list[dict[str, Any]]:
         axis.step(xs, bests, where="post", color="black", label="best so far")
         if packaged:
             axis.scatter(*zip(*packaged, strict=True), s=50, marker="*", color="tab:red", label="packaged", zorder=3)
+        if not xs:
+            axis.text(0.5, 0.5, "no trial completed yet", ha="center", va="center", transform=axis.transAxes)
+            axis.set_xticks([])
         axis.set_title(algo)
         axis.set_xlabel("completed trial")
         axis.grid(alpha=0.3)
