@@ -100,7 +100,9 @@ def method_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], re
         claim = walker.reading(*values[1:])
         statement = '"Retrace, a conservative method, lags behind T4" (TD3, final): P(td3_t4 > td3_retrace)'
         readings.add("lags:td3_retrace", statement, claim, *values, seeds.of(T4, "td3_retrace"))
-        rows.append(f"| Retrace lags behind T4 | P(td3_t4 > td3_retrace) | {_p(values)} | **{claim}** |")
+        rows.append(
+            f"| Retrace lags behind T4 | P(td3_t4 > td3_retrace) | {_p(values)} | **{claim}**{seeds.mark(T4, 'td3_retrace')} |"
+        )
     for method in NON_CONSERVATIVE:
         if not pairs.has(method, ONE_STEP):
             continue
@@ -111,7 +113,10 @@ def method_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], re
         claim = "supported" if high < 0.5 else "contradicted" if low > 0.5 else "undecided"
         statement = f'"Non-conservative methods ... underperform the one-step baseline" for {method}: P({method} > td3)'
         readings.add(f"underperform:{method}", statement, claim, point, low, high, seeds.of(method, ONE_STEP))
-        rows.append(f"| {method} underperforms one-step TD3 | P({method} > td3) | {_p(values)} | **{claim}** |")
+        rows.append(
+            f"| {method} underperforms one-step TD3 | P({method} > td3) | {_p(values)} | "
+            f"**{claim}**{seeds.mark(method, ONE_STEP)} |"
+        )
     if rows:
         lines += ["### Retrace and the non-conservative methods (final)", "", "| claim | pair | value | reading |"]
         lines += ["|---|---|---|---|", *rows, ""]
@@ -128,7 +133,9 @@ def backbone_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], 
         for score in ("final", "auc"):
             values = pairs(score, td3, sac)
             readings.pair(score, td3, sac, *values, seeds.of(td3, sac))
-            lines.append(f"| {td3} / {sac} | {score} | {_p(values)} | {walker.comparison(*values[1:])} |")
+            lines.append(
+                f"| {td3} / {sac} | {score} | {_p(values)} | {walker.comparison(*values[1:])}{seeds.mark(td3, sac)} |"
+            )
     lines.append("")
     rows = []
     for score in ("final", "auc"):
@@ -154,7 +161,7 @@ def backbone_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], 
             )
             rows.append(
                 f"| {score} | T4 > {td3_base} / T4 > {sac_base} | {_p(on_td3)} ({td3_reading}) | "
-                f"{_p(on_sac)} ({sac_reading}) | **{claim}** |"
+                f"{_p(on_sac)} ({sac_reading}) | **{claim}**{seeds.mark(T4, td3_base, 'sac_t4', sac_base)} |"
             )
     if rows:
         lines += ['### "T4 fares differently with TD3"', "", "| score | pair | on TD3 | on SAC | reading |"]
