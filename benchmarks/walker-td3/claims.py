@@ -56,6 +56,12 @@ def _p(values: tuple[float, float, float]) -> str:
     return f"{values[0]:.2f} [{values[1]:.2f}, {values[2]:.2f}]"
 
 
+def table(lines: list[str], title: str, columns: list[str], rows: list[str]) -> None:
+    """A titled Markdown table of ``rows`` added to ``lines``; nothing when there are no rows."""
+    if rows:
+        lines += [title, "", "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|", *rows, ""]
+
+
 def all_of(readings: list[str]) -> str:
     """Better than every baseline: ``supported`` if each reads supported, ``contradicted`` if any reads contradicted."""
     return "contradicted" if "contradicted" in readings else "supported" if set(readings) == {"supported"} else "undecided"
@@ -117,9 +123,7 @@ def method_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], re
             f"| {method} underperforms one-step TD3 | P({method} > td3) | {_p(values)} | "
             f"**{claim}**{seeds.mark(method, ONE_STEP)} |"
         )
-    if rows:
-        lines += ["### Retrace and the non-conservative methods (final)", "", "| claim | pair | value | reading |"]
-        lines += ["|---|---|---|---|", *rows, ""]
+    table(lines, "### Retrace and the non-conservative methods (final)", ["claim", "pair", "value", "reading"], rows)
 
 
 def backbone_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], readings: walker.Readings) -> None:
@@ -150,22 +154,13 @@ def backbone_claims(pairs: walker.Pairs, seeds: walker.Seeds, lines: list[str], 
                 f"P(sac_t4 > {sac_base}) {sac_reading}"
             )
             readings.pair(score, "sac_t4", sac_base, *on_sac, seeds.of("sac_t4", sac_base))
-            readings.add(
-                f"differs:{score}:{td3_base}",
-                statement,
-                claim,
-                np.nan,
-                np.nan,
-                np.nan,
-                seeds.of(T4, td3_base, "sac_t4", sac_base),
-            )
-            rows.append(
-                f"| {score} | T4 > {td3_base} / T4 > {sac_base} | {_p(on_td3)} ({td3_reading}) | "
-                f"{_p(on_sac)} ({sac_reading}) | **{claim}**{seeds.mark(T4, td3_base, 'sac_t4', sac_base)} |"
-            )
-    if rows:
-        lines += ['### "T4 fares differently with TD3"', "", "| score | pair | on TD3 | on SAC | reading |"]
-        lines += ["|---|---|---|---|---|", *rows, ""]
+            variants = (T4, td3_base, "sac_t4", sac_base)
+            nan = float("nan")
+            readings.add(f"differs:{score}:{td3_base}", statement, claim, nan, nan, nan, seeds.of(*variants))
+            cells = [score, f"T4 > {td3_base} / T4 > {sac_base}", f"{_p(on_td3)} ({td3_reading})"]
+            cells += [f"{_p(on_sac)} ({sac_reading})", f"**{claim}**{seeds.mark(*variants)}"]
+            rows.append("| " + " | ".join(cells) + " |")
+    table(lines, '### "T4 fares differently with TD3"', ["score", "pair", "on TD3", "on SAC", "reading"], rows)
 
 
 def wall_clock(walls: pd.DataFrame, lines: list[str]) -> None:
