@@ -6,6 +6,11 @@
 #   bash benchmarks/walker-tuned/run_studies.sh run              # resumable: run it again to continue
 #   bash benchmarks/walker-tuned/run_studies.sh save             # ROOT/studies/*.log -> benchmarks/walker-tuned/studies/
 #   bash benchmarks/walker-tuned/run_studies.sh restore          # the other way, on a new machine before run
+#
+# The confirmation runs (after the three studies), from an install of the one commit that defines their preset:
+#
+#   bash benchmarks/walker-tuned/run_studies.sh confirm-install COMMIT   # ROOT/confirm/src and ROOT/confirm/venv
+#   bash benchmarks/walker-tuned/run_studies.sh confirm [ARGS]           # resumable; ARGS go to `experiments run`
 set -euo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"
@@ -38,20 +43,34 @@ study_args() {  # the arguments every study shares, then the ones of study $1
     if [[ $1 != sac ]]; then echo --params chunk_length:8; fi
 }
 
+install_commit() {  # a git archive of commit $1 in $2/src and a non-editable install of it in $2/venv
+    local commit=$1 dir=$2
+    mkdir -p "$dir"
+    rm -rf "$dir/src.new"
+    mkdir "$dir/src.new"
+    git -C "$REPO" archive --format=tar "$commit" | tar -x -C "$dir/src.new"
+    git -C "$REPO" rev-parse "$commit" > "$dir/src.new/COMMIT"
+    rm -rf "$dir/src" && mv "$dir/src.new" "$dir/src"
+    [[ -x "$dir/venv/bin/python" ]] || python -m venv "$dir/venv"
+    "$dir/venv/bin/pip" install -q torch==2.13.0
+    "$dir/venv/bin/pip" install -q --force-reinstall --no-deps "$dir/src"
+    "$dir/venv/bin/pip" install -q "$dir/src[zoo,mujoco,plots]"
+    echo "installed $(cat "$dir/src/COMMIT") in $dir/venv"
+}
+
 case "${1:-}" in
 install)
-    commit="${2:?usage: run_studies.sh install COMMIT}"
-    mkdir -p "$ROOT"
-    rm -rf "$ROOT/src.new"
-    mkdir "$ROOT/src.new"
-    git -C "$REPO" archive --format=tar "$commit" | tar -x -C "$ROOT/src.new"
-    git -C "$REPO" rev-parse "$commit" > "$ROOT/src.new/COMMIT"
-    rm -rf "$ROOT/src" && mv "$ROOT/src.new" "$ROOT/src"
-    [[ -x "$ROOT/venv/bin/python" ]] || python -m venv "$ROOT/venv"
-    "$ROOT/venv/bin/pip" install -q torch==2.13.0
-    "$ROOT/venv/bin/pip" install -q --force-reinstall --no-deps "$ROOT/src"
-    "$ROOT/venv/bin/pip" install -q "$ROOT/src[zoo,mujoco,plots]"
-    echo "installed $(cat "$ROOT/src/COMMIT") in $ROOT/venv"
+    install_commit "${2:?usage: run_studies.sh install COMMIT}" "$ROOT"
+    ;;
+confirm-install)
+    install_commit "${2:?usage: run_studies.sh confirm-install COMMIT}" "$ROOT/confirm"
+    ;;
+confirm)
+    [[ -x "$ROOT/confirm/venv/bin/python" ]] || { echo "no install in $ROOT/confirm: confirm-install COMMIT first" >&2; exit 2; }
+    cd "$ROOT/confirm"
+    echo "== $(date -u '+%F %T') UTC: confirmation ($(cat "$ROOT/confirm/src/COMMIT"))"
+    "$ROOT/confirm/venv/bin/python" -m sb3_t4.experiments run --preset walker-tuned --n-jobs 2 \
+        --log-dir "$ROOT/confirm/logs" --progress-interval 300 "${@:2}"
     ;;
 run)
     [[ -x "$ROOT/venv/bin/python" ]] || { echo "no install in $ROOT: run_studies.sh install COMMIT first" >&2; exit 2; }
@@ -80,7 +99,7 @@ restore)
     done
     ;;
 *)
-    echo "usage: run_studies.sh install COMMIT | run | save | restore" >&2
+    echo "usage: run_studies.sh install COMMIT | run | save | restore | confirm-install COMMIT | confirm [ARGS]" >&2
     exit 2
     ;;
 esac
