@@ -1,7 +1,8 @@
 """
 Every command line of the package that the repository's prose shows parses with the package's own parser:
 ``python -m sb3_t4``, ``python -m sb3_t4.experiments``, ``python -m sb3_t4.tabular`` and
-``python -m sb3_t4.tabular.theorem1_report``; and no prose names another ``python -m sb3_t4...`` module.
+``python -m sb3_t4.tabular.theorem1_report``; no prose names another ``python -m sb3_t4...`` module, and every
+``python -m rl_zoo3.train`` (or ``enjoy``) names an algorithm RL Zoo knows once sb3_t4 registered its own.
 
 The README, the docs pages, the benchmark reports, READMEs and scripts, and the package's docstrings show commands
 that users paste. A renamed or mistyped option (``run --workers`` for ``run --n-jobs``) would only show when someone
@@ -166,3 +167,29 @@ def test_the_compute_only_module_names_the_command_line(tmp_path):
     )
     assert result.returncode == 1 and "python -m sb3_t4.tabular.theorem1_report" in result.stderr
     assert not any(tmp_path.iterdir())
+
+
+ZOO_COMMAND = re.compile(r"python -m rl_zoo3\.(?:train|enjoy|record_video)\b[^`\n]*?(?:--algo|-a)\s+([A-Za-z0-9_]+)")
+
+
+def test_every_documented_zoo_command_names_an_algorithm_the_zoo_knows():
+    """``python -m rl_zoo3.train --algo NAME`` (and ``enjoy``): NAME is in RL Zoo's ``ALGOS`` once sb3_t4 registered."""
+    from rl_zoo3.utils import ALGOS
+
+    from sb3_t4.zoo import register
+
+    register()
+    named, unknown = 0, []
+    for path in documented_files():
+        for number, line in enumerate(path.read_text().split("\n"), 1):
+            for match in ZOO_COMMAND.finditer(line):
+                named += 1
+                if match.group(1) not in ALGOS and not PLACEHOLDER.search(match.group(1)):
+                    unknown.append(f"{path.relative_to(ROOT)}:{number}: --algo {match.group(1)}")
+    assert not unknown, "\n".join(unknown)
+    assert named >= 20, f"only {named} documented zoo commands found"
+
+
+def test_the_zoo_commands_read_from_text():
+    text = "run `python -m rl_zoo3.train --algo sac_t5 --env Walker2d-v5` then python -m rl_zoo3.enjoy -a dqn_t4 -f logs"
+    assert [match.group(1) for match in ZOO_COMMAND.finditer(text)] == ["sac_t5", "dqn_t4"]
