@@ -58,6 +58,7 @@ install_commit() {  # a git archive of commit $1 in $2/src and a non-editable in
     echo "installed $(cat "$dir/src/COMMIT") in $dir/venv"
 }
 
+main() {  # the whole file is read before anything runs, so an edit to it cannot reach a run in progress
 case "${1:-}" in
 install)
     install_commit "${2:?usage: run_studies.sh install COMMIT}" "$ROOT"
@@ -103,3 +104,7 @@ restore)
     exit 2
     ;;
 esac
+}
+
+main "$@"
+exit $?
