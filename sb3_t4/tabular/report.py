@@ -693,6 +693,13 @@ def _section_theorem1_search(out: Path) -> list[str]:
     ]
 
 
+def _save_figure(fig: Any, path: Path) -> None:
+    """Lay out ``fig``, write it to ``path`` at the lab's resolution and free it."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    pyplot().close(fig)
+
+
 def write_summary(
     config: LabConfig,
     results: dict[str, Any],
@@ -777,9 +784,7 @@ def write_evaluation(setup: EnvSetup, config: LabConfig, frame: pd.DataFrame, ou
         f"{mdp.name}: sampled policy evaluation, beta = {config.behaviour}, pi = {config.target}, gamma = {gamma:g}, "
         f"lambda = {config.lambda_:g} (values floored at {FLOOR_ERROR:g})"
     )
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_bias_variance.png", dpi=90)
-    plt.close(fig)
+    _save_figure(fig, out / f"{setup.tag}_bias_variance.png")
     return frame
 
 
@@ -839,9 +844,7 @@ def write_diagnostics(setup: EnvSetup, config: LabConfig, results: dict[str, Any
     ax.set_title("disagreement per state")
     ax.legend(fontsize=7)
     fig.suptitle(f"{mdp.name}: beta = {config.behaviour}, pi = {config.target}")
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_fig3a.png", dpi=90)
-    plt.close(fig)
+    _save_figure(fig, out / f"{setup.tag}_fig3a.png")
     return results
 
 
@@ -875,9 +878,7 @@ def write_lemma2(setups: list[EnvSetup], frame: pd.DataFrame, measured: dict[str
     axes[1].set_ylim(-0.02, 1.05)
     axes[1].set_title("measured (d, rho): bound vs exact coupled chains")
     axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "fig3b_lemma2.png", dpi=90)
-    plt.close(fig)
+    _save_figure(fig, out / "fig3b_lemma2.png")
     return measured
 
 
@@ -909,9 +910,7 @@ def write_meeting(setup: EnvSetup, rows: list[dict[str, Any]], plot_data: dict[s
     )
     axes[1].legend(fontsize=7)
     fig.suptitle(setup.mdp.name)
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_meeting.png", dpi=90)
-    plt.close(fig)
+    _save_figure(fig, out / f"{setup.tag}_meeting.png")
     return rows
 
 
@@ -957,7 +956,5 @@ def write_operators(setup: EnvSetup, config: LabConfig, frame: pd.DataFrame, out
         ax.set_title(f"gamma={gamma:g}, lambda={config.lambda_:g}: {title_eta}", fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle(f"{mdp.name}: sup-norm modulus of the exact expected operators, {main_pair}")
-    fig.tight_layout()
-    fig.savefig(out / f"{setup.tag}_contraction.png", dpi=90)
-    plt.close(fig)
+    _save_figure(fig, out / f"{setup.tag}_contraction.png")
     return frame
