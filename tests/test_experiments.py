@@ -9,6 +9,7 @@ Needs rliable (its ``metrics``), matplotlib, pandas and tensorboard (the ``plots
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -221,8 +222,8 @@ def test_report_on_synthetic_logs(synthetic):
         "cap_ablation_curves.png",
     ):
         assert (out / name).is_file(), name
-    for csv in out.glob("*.csv"):
-        assert csv.read_text().startswith("# command: pytest synthetic\n# versions: "), csv.name
+    for table in out.glob("*.csv"):
+        assert table.read_text().startswith("# command: pytest synthetic\n# versions: "), table.name
     scores = pd.read_csv(out / "scores.csv", comment="#")
     row = scores[(scores.variant == "a") & (scores.env == "Walker2d-v5") & (scores.seed == 3)].iloc[0]
     assert row["final"] == pytest.approx(2.0) and row["auc"] == pytest.approx(2.0 * 0.625)
@@ -637,6 +638,30 @@ def test_walker_td3_preset_is_the_walker_protocol_on_the_td3_backbone():
     config = baseline_config("td3", "Walker2d-v5")["Walker2d-v5"]
     assert config["noise_type"] == "normal" and config["noise_std"] == 0.1 and config["policy_delay"] == 2
     assert config["target_policy_noise"] == 0.2 and config["target_noise_clip"] == 0.5 and "cap_length" not in config
+
+
+def test_walker_tuned_preset_runs_each_study_best_on_fresh_seeds_with_the_walker_protocol():
+    walker, tuned = presets.get_preset("walker"), presets.get_preset("walker-tuned")
+    assert tuned.envs == walker.envs and tuned.n_runs == 15
+    assert tuned.seeds == (100, 101, 102, 103, 104) and not set(tuned.seeds) & set(walker.seeds)
+    assert tuned.t4 == ("sac_t4_tuned",) and tuned.baselines == ("sac_tuned", "sac_pql_tuned")
+    commands = {spec.variant.name: spec.command(Path(".")) for spec in plan(tuned) if spec.seed == 100}
+    algos = {name: command[command.index("--algo") + 1] for name, command in commands.items()}
+    assert algos == {"sac_t4_tuned": "sac_t4", "sac_tuned": "sac", "sac_pql_tuned": "sac_pql"}
+    # the studies' best trials (benchmarks/walker-tuned/trials_*.csv), the corrected operators at the studies' chunk length
+    trials = Path(__file__).resolve().parents[1] / "benchmarks" / "walker-tuned"
+    best = {}
+    for study in ("sac_t4", "sac", "sac_pql"):
+        with open(trials / f"trials_{study}.csv", newline="") as handle:
+            rows = [row for row in csv.DictReader(handle) if row["state"] == "COMPLETE"]
+        best[study] = max(rows, key=lambda row: float(row["value"]))
+    t4, pql = commands["sac_t4_tuned"], commands["sac_pql_tuned"]
+    assert f"cap_length:{best['sac_t4']['cap_length']}" in t4 and f"lambda_:{best['sac_t4']['lambda_']}" in t4
+    assert f"operator_kwargs:dict(disagreement='{best['sac_t4']['disagreement']}')" in t4
+    assert f"n_steps:{best['sac']['n_steps']}" in commands["sac_tuned"] and "-conf" in commands["sac_tuned"]
+    assert f"cap_length:{best['sac_pql']['cap_length']}" in pql and f"lambda_:{best['sac_pql']['lambda_']}" in pql
+    assert all(f"chunk_length:{presets.CHUNK_LENGTH}" in command for command in (t4, pql))
+    assert "chunk_length" not in " ".join(commands["sac_tuned"])
 
 
 def test_hopper_chunks_preset_pairs_each_chunked_t4_with_its_independent_twin():

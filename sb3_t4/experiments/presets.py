@@ -384,6 +384,47 @@ WALKER_TD3 = Preset(
 )
 
 
+#: The best configuration of each Walker2d-v5 trace-only Optuna study (benchmarks/walker-tuned/: 24 trials of 50k
+#: steps each), run on seeds no trial used with the walker preset's budget and protocol. SAC-T4's best was its packaged
+#: trial (K=5, lambda 0.7, paper proxy) at the study's chunk length; SB3 SAC's was n_steps=9; SAC-PQL's K=9, lambda 0.33.
+WALKER_TUNED_VARIANTS = (
+    Variant(
+        "sac_t4_tuned",
+        "sac_t4",
+        _params(
+            cap_length="5",
+            lambda_="0.7",
+            operator_kwargs=operator_kwargs_param(disagreement="paper"),
+            chunk_length=str(CHUNK_LENGTH),
+        ),
+        label=f"SAC-T4 tuned (K=5, lambda 0.7, paper p, C={CHUNK_LENGTH})",
+    ),
+    Variant("sac_tuned", "sac", _params(n_steps="9"), label="SAC SB3 tuned (n_steps=9)"),
+    Variant(
+        "sac_pql_tuned",
+        "sac_pql",
+        _params(cap_length="9", lambda_="0.3303348210038741", chunk_length=str(CHUNK_LENGTH)),
+        label=f"SAC-PQL tuned (K=9, lambda 0.33, C={CHUNK_LENGTH})",
+    ),
+)
+
+WALKER_TUNED = Preset(
+    name="walker-tuned",
+    description=(
+        "The confirmation of the Walker2d-v5 trace-only Optuna studies (benchmarks/walker-tuned): each study's best "
+        "configuration (SAC-T4 K=5 lambda 0.7 paper proxy with chunks of 8, SB3's SAC n_steps=9, SAC-PQL K=9 lambda "
+        "0.33 with chunks of 8) on 5 seeds that no trial used (100-104), the walker preset's budget and protocol "
+        "(100k env steps, evaluation every 5k steps over 10 episodes, checkpoints every 10k steps, torch's fused Adam); "
+        "analyse together with the walker preset's runs."
+    ),
+    variants=WALKER_TUNED_VARIANTS,
+    envs=WALKER.envs,
+    seeds=(100, 101, 102, 103, 104),
+    t4=("sac_t4_tuned",),
+    baselines=("sac_tuned", "sac_pql_tuned"),
+)
+
+
 def _build_presets() -> dict[str, Preset]:
     """The presets for the operators registered now (``quick`` and ``paper`` include every registered operator)."""
     quick_variants = _operators("sac")
@@ -451,6 +492,7 @@ def _build_presets() -> dict[str, Preset]:
         "sparse-catch": SPARSE_CATCH,
         "walker": WALKER,
         "walker-td3": WALKER_TD3,
+        "walker-tuned": WALKER_TUNED,
         "hopper-chunks": HOPPER_CHUNKS,
         "paper": Preset(
             name="paper",
