@@ -106,5 +106,4 @@ restore)
 esac
 }
 
-main "$@"
-exit $?
+main "$@"; exit $?  # one line: bash reads no further once main returns, even if the file changed
