@@ -8,9 +8,12 @@ of Y gives P = 1 with the CI [1, 1] (every resample keeps them apart), and inter
 from __future__ import annotations
 
 import importlib.util
+import io
 import sys
+import tarfile
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -103,3 +106,37 @@ def test_missing_seeds_make_a_reading_interim_and_a_missing_method_no_reading(tm
 )
 def test_the_two_rescue_rules(t_n, t_n5, expected):
     assert claims.rescue_readings(t_n, t_n5) == expected
+
+
+def test_the_committed_final_scores_are_those_of_the_committed_runs():
+    """
+    ``scores.csv`` of the report, against the run folders in ``finished_runs.tar.gz`` read here with numpy alone: each
+    run's evaluation at its last step (100k; in a resumed run's last segment), 10 episodes, its mean return and that
+    return normalised by the paper's Table 4 (random 1.63, expert 4592.3).
+    """
+    folder = ROOT / "benchmarks" / "walker-tuned"
+    found: dict[tuple[str, int], float] = {}
+    with tarfile.open(folder / "finished_runs.tar.gz") as archive:
+        for member in archive.getmembers():
+            if not member.name.endswith("/evaluations.npz"):
+                continue
+            _, variant, env, seed, *_ = member.name.split("/")
+            assert env == "Walker2d-v5"
+            extracted = archive.extractfile(member)
+            assert extracted is not None
+            with np.load(io.BytesIO(extracted.read())) as evaluations:
+                at_end = evaluations["timesteps"] == 100_000
+                if at_end.any():
+                    returns = evaluations["results"][at_end][-1]
+                    assert returns.shape == (10,)
+                    key = (variant, int(seed.removeprefix("seed_")))
+                    assert key not in found, f"{key}: two segments end at 100k steps"
+                    found[key] = float(returns.mean())
+    scores = pd.read_csv(folder / "scores.csv", comment="#")
+    tuned = scores[scores.variant.isin(["sac_t4_tuned", "sac_tuned", "sac_pql_tuned"])]
+    assert set(found) == {(row.variant, row.seed) for row in tuned.itertuples()}
+    assert len(found) == 15
+    for row in tuned.itertuples():
+        raw = found[(row.variant, row.seed)]
+        assert row.final_return == pytest.approx(raw, rel=1e-6)
+        assert row.final == pytest.approx((raw - 1.63) / (4592.3 - 1.63), rel=1e-6)
