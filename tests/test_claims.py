@@ -62,7 +62,7 @@ BOUNDARY = re.compile(r"(?<=[.!?])\**\s+(?=[A-Z(\"`*\[<])|(?<=;)\s+|\n\s*\n|\n\s
 def claim_files() -> list[Path]:
     files = [ROOT / "README.md", ROOT / "docs" / "results.rst"]
     for name in ("README.md", "notes.md"):
-        files += sorted(path for path in BENCHMARKS.rglob(name))
+        files += sorted(BENCHMARKS.rglob(name))
     return files
 
 
